@@ -1,0 +1,41 @@
+"""Environments of the MIS transfer paper; importing this package registers the ``mistransfer/*`` ids."""
+
+import gymnasium
+
+from envs.cartpole import CartPoleModel, ContinuousCartPoleEnv
+from envs.common import MisTransferEnv, TransitionModel
+from envs.lqg import LQG1DEnv, LQG1DModel, LQREnv, LQRModel
+from envs.minigolf import MinigolfEnv, MinigolfModel
+
+#: id -> (string entry point, max_episode_steps); string entry points keep SubprocVecEnv workers importable
+ENV_IDS: dict[str, tuple[str, int]] = {
+    "mistransfer/LQG1D-v0": ("envs.lqg:LQG1DEnv", 20),
+    "mistransfer/LQR-v0": ("envs.lqg:LQREnv", 20),
+    "mistransfer/ContinuousCartPole-v0": ("envs.cartpole:ContinuousCartPoleEnv", 200),
+    "mistransfer/Minigolf-v0": ("envs.minigolf:MinigolfEnv", 20),
+}
+
+
+def register_envs() -> None:
+    """Register every id once (a second call, e.g. after a module reload, is a silent no-op)."""
+    for env_id, (entry_point, max_episode_steps) in ENV_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry_point, max_episode_steps=max_episode_steps)
+
+
+register_envs()
+
+__all__ = [
+    "ENV_IDS",
+    "CartPoleModel",
+    "ContinuousCartPoleEnv",
+    "LQG1DEnv",
+    "LQG1DModel",
+    "LQREnv",
+    "LQRModel",
+    "MinigolfEnv",
+    "MinigolfModel",
+    "MisTransferEnv",
+    "TransitionModel",
+    "register_envs",
+]

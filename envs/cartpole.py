@@ -1,0 +1,201 @@
+"""Continuous-action cart-pole (paper Section 6.2 and Appendix D.2).
+
+Sutton-Barto cart-pole integrated with an explicit Euler step (positions move with the *old* velocities),
+force ``30 * clip(a, ±1)``, reward 1 on every step including the failing one, termination when
+``|x| > 2.4`` or ``|ϑ| > 12°``. Observation ``[x, ẋ, ϑ, ϑ̇]``.
+
+Stochasticity, so that an exact transition density exists: Gaussian noise of std ``noise_std`` is added to the
+two velocity components only. The positions are a deterministic function of the previous state
+(``x' = x + τ ẋ``, ``ϑ' = ϑ + τ ϑ̇``), identical in every task, so in a likelihood ratio they cancel; ``log_prob``
+therefore returns the Gaussian log-density of the two velocities and ``-inf`` when an observed position is not
+the deterministic one (tolerance ``1e-9 (1 + |value|)``).
+
+The authors' research code instead steps deterministically and weights with a Gaussian pseudo-likelihood
+over all four components: ``pseudo_likelihood_std`` reproduces this (``noise_std`` then defaults to, and must be, 0);
+that ``log_prob`` is *not* the density of the env's transitions.
+"""
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from envs.common import (
+    BLACK,
+    MisTransferEnv,
+    TransitionModel,
+    as_batch,
+    canvas,
+    check_scalar,
+    deterministic_density_error,
+    draw_segment,
+    fill_disc,
+    fill_rect,
+    to_pixel,
+)
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+_POSITION_RTOL = 1e-9
+X_THRESHOLD = 2.4
+THETA_THRESHOLD = 12.0 * 2.0 * math.pi / 360.0
+#: nominal velocity bound of the observation space (the Gaussian noise is unbounded in principle; reaching it
+#: would take thousands of standard deviations)
+VELOCITY_BOUND = 1000.0
+
+
+class CartPoleModel(TransitionModel):
+    """
+    Transition model of :class:`ContinuousCartPoleEnv`.
+
+    :param masscart: cart mass (> 0)
+    :param length: pole half-length (> 0), as in gym's CartPole
+    :param noise_std: std of the Gaussian noise on the two velocity components (>= 0)
+    :param pseudo_likelihood_std: if set (> 0), the dynamics are deterministic (``noise_std`` must be 0) and
+        ``log_prob`` is the pseudo-likelihood ``N(s'; f(s, a), pseudo_likelihood_std² I)`` over all 4 components
+    """
+
+    gravity = 9.8
+    masspole = 0.1
+    force_mag = 30.0
+    tau = 0.02
+
+    def __init__(
+        self, masscart: float = 1.0, length: float = 0.5, noise_std: float = 0.05, pseudo_likelihood_std: float | None = None
+    ) -> None:
+        super().__init__(obs_dim=4, act_dim=1)
+        self.masscart = check_scalar("masscart", masscart, positive=True)
+        self.length = check_scalar("length", length, positive=True)
+        self.noise_std = check_scalar("noise_std", noise_std, nonnegative=True)
+        self.pseudo_likelihood_std = (
+            None
+            if pseudo_likelihood_std is None
+            else check_scalar("pseudo_likelihood_std", pseudo_likelihood_std, positive=True)
+        )
+        if self.pseudo_likelihood_std is not None and self.noise_std != 0.0:
+            raise ValueError(
+                "noise_std must be 0 when pseudo_likelihood_std is set (the pseudo-likelihood option steps deterministically)"
+            )
+
+    def params(self) -> dict[str, Any]:
+        return {
+            "masscart": self.masscart,
+            "length": self.length,
+            "noise_std": self.noise_std,
+            "pseudo_likelihood_std": self.pseudo_likelihood_std,
+        }
+
+    def deterministic_next(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """
+        Noise-free Euler step ``f(s, a)``.
+
+        :param obs: ``(N, 4)`` states ``[x, ẋ, ϑ, ϑ̇]``
+        :param actions: ``(N, 1)`` unclipped actions
+        :return: ``(N, 4)``
+        """
+        s, a, _ = self._check(obs, actions)
+        x, x_dot, theta, theta_dot = s.T
+        force = self.force_mag * np.clip(a[:, 0], -1.0, 1.0)
+        total_mass = self.masscart + self.masspole
+        polemass_length = self.masspole * self.length
+        cos, sin = np.cos(theta), np.sin(theta)
+        temp = (force + polemass_length * theta_dot**2 * sin) / total_mass
+        theta_acc = (self.gravity * sin - cos * temp) / (self.length * (4.0 / 3.0 - self.masspole * cos**2 / total_mass))
+        x_acc = temp - polemass_length * theta_acc * cos / total_mass
+        tau = self.tau
+        return np.stack([x + tau * x_dot, x_dot + tau * x_acc, theta + tau * theta_dot, theta_dot + tau * theta_acc], axis=1)
+
+    def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """
+        Log-density of the two velocity components (``-inf`` if a position is not the deterministic one),
+        or the pseudo-likelihood over all four components when ``pseudo_likelihood_std`` is set.
+        """
+        f = self.deterministic_next(obs, actions)
+        s2 = as_batch("next_obs", next_obs, 4, f.shape[0])
+        if self.pseudo_likelihood_std is not None:
+            sd = self.pseudo_likelihood_std
+            return (-0.5 * ((s2 - f) / sd) ** 2 - math.log(sd) - _LOG_SQRT_2PI).sum(axis=1)
+        if self.noise_std == 0.0:
+            raise deterministic_density_error("This cart-pole task")
+        sd = self.noise_std
+        vel = [1, 3]
+        logp = (-0.5 * ((s2[:, vel] - f[:, vel]) / sd) ** 2 - math.log(sd) - _LOG_SQRT_2PI).sum(axis=1)
+        pos = [0, 2]
+        pos_ok = np.all(np.abs(s2[:, pos] - f[:, pos]) <= _POSITION_RTOL * (1.0 + np.abs(f[:, pos])), axis=1)
+        return np.where(pos_ok, logp, -np.inf)
+
+    def mean(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return self.deterministic_next(obs, actions)
+
+    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        f = self.deterministic_next(obs, actions)
+        noise = rng.standard_normal((f.shape[0], 2)) * self.noise_std
+        f[:, [1, 3]] += noise
+        return f
+
+
+class ContinuousCartPoleEnv(MisTransferEnv):
+    """
+    Cart-pole with a continuous force and a noisy Euler step (see the module docstring).
+
+    ``gamma = 0.99`` is the documented default discount; registered with ``max_episode_steps=200``.
+
+    :param masscart: cart mass (target 1.0)
+    :param length: pole half-length (target 0.5)
+    :param noise_std: std of the Gaussian noise on the two velocities; ``None`` means 0.05, or 0 when
+        ``pseudo_likelihood_std`` is set. ``noise_std=0`` without pseudo-likelihood is deterministic and
+        ``log_prob`` raises.
+    :param pseudo_likelihood_std: authors'-code option: deterministic steps and a Gaussian pseudo-likelihood
+    :param render_mode: ``None`` or ``"rgb_array"``
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
+    gamma = 0.99
+    default_horizon = 200
+    transition_model: CartPoleModel
+
+    def __init__(
+        self,
+        masscart: float = 1.0,
+        length: float = 0.5,
+        noise_std: float | None = None,
+        pseudo_likelihood_std: float | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__(render_mode)
+        if noise_std is None:
+            noise_std = 0.05 if pseudo_likelihood_std is None else 0.0
+        self.transition_model = CartPoleModel(masscart, length, noise_std, pseudo_likelihood_std)
+        pos_x = X_THRESHOLD + CartPoleModel.tau * VELOCITY_BOUND
+        pos_theta = THETA_THRESHOLD + CartPoleModel.tau * VELOCITY_BOUND
+        high = np.array([pos_x, VELOCITY_BOUND, pos_theta, VELOCITY_BOUND])
+        self.observation_space = spaces.Box(-high, high, dtype=np.float64)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._task = self.transition_model.params()
+
+    def reward_fn(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        s, _, _ = self.transition_model._check(obs, actions, next_obs)
+        return np.ones(s.shape[0])
+
+    def is_terminal(self, next_obs: np.ndarray) -> np.ndarray:
+        s2 = as_batch("next_obs", next_obs, 4)
+        return (np.abs(s2[:, 0]) > X_THRESHOLD) | (np.abs(s2[:, 2]) > THETA_THRESHOLD)
+
+    def _initial_state(self) -> np.ndarray:
+        return self.np_random.uniform(-0.05, 0.05, size=(4,)).astype(np.float64)
+
+    def _render_frame(self, state: np.ndarray) -> np.ndarray:
+        # Schematic: track, cart box, pole (drawn with the task's length), the ±2.4 failure limits.
+        img = canvas(100, 400)
+        track_row, lim = 75, 1.2 * X_THRESHOLD
+        fill_rect(img, track_row, track_row, 0, 399, BLACK)
+        for edge in (-X_THRESHOLD, X_THRESHOLD):
+            col = to_pixel(edge, -lim, lim, 400)
+            fill_rect(img, track_row - 6, track_row + 6, col, col, (200, 30, 30))
+        cart_col = to_pixel(float(state[0]), -lim, lim, 400)
+        fill_rect(img, track_row - 10, track_row - 1, cart_col - 12, cart_col + 12, (40, 40, 160))
+        pole_px = min(2.0 * self.transition_model.length * 400 / (2 * lim), 90.0)
+        top = (track_row - 10 - pole_px * math.cos(state[2]), cart_col + pole_px * math.sin(state[2]))
+        draw_segment(img, (track_row - 10, cart_col), top, (200, 140, 60), half_width=2.0)
+        fill_disc(img, track_row - 10, cart_col, 2.5, BLACK)
+        return img

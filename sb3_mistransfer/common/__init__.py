@@ -1,0 +1,1 @@
+"""Shared numpy building blocks: feature maps, policy density families, type aliases."""

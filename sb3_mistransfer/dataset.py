@@ -1,0 +1,584 @@
+"""
+Trajectory datasets: whole episodes grouped in components (one behaviour policy in one task each).
+
+A component j is the pair (theta_j, P_j) of the paper with the n_j episodes it generated. Arrays are padded to
+the dataset horizon T; ``lengths`` gives each episode's number of valid steps. Actions are the *unclipped*
+samples of the behaviour policy (its density is over them); the dynamics saw the clipped action.
+
+Files are compressed ``.npz`` archives with the arrays and a JSON metadata string; nothing is pickled, and a
+file is written to a temporary name and renamed, so a failing save never leaves a corrupt dataset behind.
+"""
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_mistransfer.common.linear_gaussian import density_family
+
+FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
+FORMAT_VERSION = 1
+ORIGINS = ("source", "target")
+_ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "lengths", "terminated", "truncated", "component")
+
+
+def _jsonable(value: Any, what: str) -> Any:
+    try:
+        return json.loads(json.dumps(value, allow_nan=False, default=_to_builtin))
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{what} must be JSON-serialisable with finite numbers: {error}") from error
+
+
+def _to_builtin(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"object of type {type(value).__name__} is not JSON serialisable")
+
+
+@dataclass(frozen=True)
+class Component:
+    """
+    Metadata of one component: the behaviour policy and the task that generated its episodes.
+
+    :param env_id: gymnasium id of the environment
+    :param task: task parameters (``gym.make`` kwargs) of the episodes
+    :param policy: behaviour policy class name (e.g. ``"LinearPolicy"``)
+    :param policy_kwargs: its keyword arguments (density-relevant ones: features and std)
+    :param policy_params: flat behaviour parameters theta_j
+    :param origin: ``"source"`` (given data) or ``"target"`` (a batch collected by a learner in its target task)
+    :param info: free JSON metadata (e.g. iteration, seed, horizon)
+    """
+
+    env_id: str
+    task: dict[str, Any]
+    policy: str
+    policy_kwargs: dict[str, Any]
+    policy_params: np.ndarray
+    origin: str = "source"
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise ValueError(f"component env_id must be a non-empty string, got {self.env_id!r}")
+        if not isinstance(self.task, Mapping):
+            raise ValueError(f"component task must be a dict of task parameters, got {self.task!r}")
+        if self.origin not in ORIGINS:
+            raise ValueError(f"component origin must be one of {ORIGINS}, got {self.origin!r}")
+        if self.policy_params is None:
+            raise ValueError("component has no behaviour policy parameters (policy_params is None)")
+        params = np.asarray(self.policy_params, dtype=np.float64).reshape(-1)
+        if params.size == 0 or not np.all(np.isfinite(params)):
+            raise ValueError(f"behaviour policy parameters must be a non-empty finite vector, got {self.policy_params!r}")
+        object.__setattr__(self, "policy_params", params)
+        object.__setattr__(self, "task", _jsonable(dict(self.task), "component task"))
+        object.__setattr__(self, "policy_kwargs", _jsonable(dict(self.policy_kwargs or {}), "component policy_kwargs"))
+        object.__setattr__(self, "info", _jsonable(dict(self.info), "component info"))
+
+    @property
+    def task_key(self) -> str:
+        """Identity of the task (env id + parameters), used to match components with transition models."""
+        return task_key(self.env_id, self.task)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "env_id": self.env_id,
+            "task": self.task,
+            "policy": self.policy,
+            "policy_kwargs": self.policy_kwargs,
+            "policy_params": self.policy_params.tolist(),
+            "origin": self.origin,
+            "info": self.info,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "Component":
+        missing = {"env_id", "task", "policy", "policy_params"} - set(data)
+        if missing:
+            raise ValueError(f"component metadata lacks {sorted(missing)}")
+        return cls(
+            env_id=data["env_id"],
+            task=data["task"],
+            policy=data["policy"],
+            policy_kwargs=data.get("policy_kwargs", {}),
+            policy_params=np.asarray(data["policy_params"], dtype=np.float64),
+            origin=data.get("origin", "source"),
+            info=data.get("info", {}),
+        )
+
+
+def task_key(env_id: str, task: Mapping[str, Any]) -> str:
+    """Canonical string of (env id, task parameters); two components share dynamics iff their keys are equal."""
+    return json.dumps({"env_id": env_id, "task": _jsonable(dict(task), "task")}, sort_keys=True)
+
+
+class TrajectoryDataset:
+    """
+    Whole trajectories grouped in components, padded to a common horizon.
+
+    :param observations: ``(N, T, obs_dim)`` states s_t
+    :param actions: ``(N, T, action_dim)`` unclipped actions a_t
+    :param rewards: ``(N, T)`` rewards r_t as the behaviour task returned them
+    :param next_observations: ``(N, T, obs_dim)`` next states s_{t+1} (the true last state of an episode, not a reset)
+    :param lengths: ``(N,)`` valid steps per episode (1..T)
+    :param terminated: ``(N,)`` whether each episode ended in a terminal state
+    :param truncated: ``(N,)`` whether it was cut by a time limit
+    :param component: ``(N,)`` component index of each episode
+    :param components: metadata of the components (index = position)
+    """
+
+    def __init__(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_observations: np.ndarray,
+        lengths: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        component: np.ndarray,
+        components: Sequence[Component],
+    ) -> None:
+        self.observations = np.array(observations, dtype=np.float64)
+        self.actions = np.array(actions, dtype=np.float64)
+        self.rewards = np.array(rewards, dtype=np.float64)
+        self.next_observations = np.array(next_observations, dtype=np.float64)
+        self.lengths = np.array(lengths, dtype=np.int64)
+        self.terminated = np.array(terminated, dtype=bool)
+        self.truncated = np.array(truncated, dtype=bool)
+        self.component = np.array(component, dtype=np.int64)
+        self.components = list(components)
+        self._validate()
+
+    # -- shape and content checks -------------------------------------------------------------------------------
+
+    def _validate(self) -> None:  # noqa: C901
+        obs, actions = self.observations, self.actions
+        if obs.ndim != 3 or actions.ndim != 3:
+            raise ValueError(
+                f"observations and actions must be (N, T, dim) arrays, got {obs.shape} and {actions.shape}"
+            )
+        n, horizon = obs.shape[:2]
+        expected = {
+            "actions": (n, horizon, actions.shape[2]),
+            "rewards": (n, horizon),
+            "next_observations": obs.shape,
+            "lengths": (n,),
+            "terminated": (n,),
+            "truncated": (n,),
+            "component": (n,),
+        }
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"{name} has shape {getattr(self, name).shape}, expected {shape}")
+        if horizon < 1:
+            raise ValueError("dataset horizon must be at least 1")
+        if n and (self.lengths.min() < 1 or self.lengths.max() > horizon):
+            raise ValueError(f"episode lengths must lie in [1, {horizon}], got [{self.lengths.min()}, {self.lengths.max()}]")
+        if not self.components:
+            if n:
+                raise ValueError("trajectories are given but no component metadata")
+        else:
+            if n and (self.component.min() < 0 or self.component.max() >= len(self.components)):
+                raise ValueError(f"component indices must lie in [0, {len(self.components) - 1}]")
+            sizes = np.bincount(self.component, minlength=len(self.components))
+            if np.any(sizes == 0):
+                empty = [j for j in range(len(self.components)) if sizes[j] == 0]
+                raise ValueError(f"components {empty} have no trajectories")
+        mask = self.mask
+        for name in ("observations", "actions", "next_observations"):
+            values = getattr(self, name)
+            if not np.all(np.isfinite(values[mask])):
+                bad = int(np.flatnonzero((~np.isfinite(values).all(axis=2) & mask).any(axis=1))[0])
+                raise ValueError(f"{name} contain non-finite values (first in trajectory {bad})")
+            values[~mask] = 0.0
+        if not np.all(np.isfinite(self.rewards[mask])):
+            bad = int(np.flatnonzero((~np.isfinite(self.rewards) & mask).any(axis=1))[0])
+            raise ValueError(f"rewards contain non-finite values (first in trajectory {bad})")
+        self.rewards[~mask] = 0.0
+        obs_dim, action_dim = obs.shape[2], actions.shape[2]
+        for j, comp in enumerate(self.components):
+            if not isinstance(comp, Component):
+                raise TypeError(f"components[{j}] must be a Component, got {type(comp).__name__}")
+            family = density_family(comp.policy, comp.policy_kwargs, obs_dim, action_dim)
+            if comp.policy_params.shape[0] != family.n_mean_params:
+                raise ValueError(
+                    f"component {j} ({comp.env_id} {comp.task}): behaviour parameters have {comp.policy_params.shape[0]} "
+                    f"entries but policy {comp.policy} with {comp.policy_kwargs} has {family.n_mean_params}"
+                )
+
+    # -- views --------------------------------------------------------------------------------------------------
+
+    @property
+    def n_trajectories(self) -> int:
+        return int(self.observations.shape[0])
+
+    def __len__(self) -> int:
+        return self.n_trajectories
+
+    @property
+    def n_components(self) -> int:
+        return len(self.components)
+
+    @property
+    def horizon(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observations.shape[2])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.actions.shape[2])
+
+    @property
+    def mask(self) -> np.ndarray:
+        """``(N, T)`` True on valid steps."""
+        return np.arange(self.horizon)[None, :] < self.lengths[:, None]
+
+    @property
+    def component_sizes(self) -> np.ndarray:
+        return np.bincount(self.component, minlength=self.n_components)
+
+    def rows(self, j: int) -> np.ndarray:
+        """Indices of the trajectories of component ``j`` in data order."""
+        return np.flatnonzero(self.component == j)
+
+    def __repr__(self) -> str:
+        return (
+            f"TrajectoryDataset({self.n_trajectories} trajectories, {self.n_components} components, "
+            f"horizon {self.horizon}, obs_dim {self.obs_dim}, action_dim {self.action_dim})"
+        )
+
+    def summary(self) -> list[dict[str, Any]]:
+        """One row per component: env id, task, origin, behaviour parameters, episodes, mean return."""
+        sizes = self.component_sizes
+        returns = self.rewards.sum(axis=1)
+        return [
+            {
+                "component": j,
+                "env_id": c.env_id,
+                "task": c.task,
+                "origin": c.origin,
+                "policy_params": c.policy_params.tolist(),
+                "episodes": int(sizes[j]),
+                "mean_return": float(returns[self.component == j].mean()),
+            }
+            for j, c in enumerate(self.components)
+        ]
+
+    # -- transformations ----------------------------------------------------------------------------------------
+
+    def with_horizon(self, horizon: int) -> "TrajectoryDataset":
+        """
+        A copy padded or cut to ``horizon`` steps; episodes cut short are marked truncated.
+
+        :param horizon: new horizon
+        :return: the new dataset
+        """
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        if horizon == self.horizon:
+            return self.copy()
+        if horizon < self.horizon:
+            cut = self.lengths > horizon
+            return TrajectoryDataset(
+                self.observations[:, :horizon],
+                self.actions[:, :horizon],
+                self.rewards[:, :horizon],
+                self.next_observations[:, :horizon],
+                np.minimum(self.lengths, horizon),
+                self.terminated & ~cut,
+                self.truncated | cut,
+                self.component,
+                self.components,
+            )
+        pad = horizon - self.horizon
+
+        def padded(array: np.ndarray) -> np.ndarray:
+            return np.pad(array, [(0, 0), (0, pad)] + [(0, 0)] * (array.ndim - 2))
+
+        return TrajectoryDataset(
+            padded(self.observations),
+            padded(self.actions),
+            padded(self.rewards),
+            padded(self.next_observations),
+            self.lengths,
+            self.terminated,
+            self.truncated,
+            self.component,
+            self.components,
+        )
+
+    def copy(self) -> "TrajectoryDataset":
+        return TrajectoryDataset(*(getattr(self, key) for key in _ARRAY_KEYS), self.components)
+
+    def merge(self, *others: "TrajectoryDataset") -> "TrajectoryDataset":
+        """
+        Concatenate datasets (components are appended in order); horizons are padded to the longest.
+
+        Usable as ``a.merge(b, c)`` or ``TrajectoryDataset.merge(a, b, c)``.
+
+        :param others: datasets with the same observation and action dimensions
+        :return: the merged dataset
+        """
+        datasets = [self, *others]
+        for other in datasets:
+            if not isinstance(other, TrajectoryDataset):
+                raise TypeError(f"can only merge TrajectoryDataset objects, got {type(other).__name__}")
+            if (other.obs_dim, other.action_dim) != (self.obs_dim, self.action_dim):
+                raise ValueError(
+                    f"cannot merge datasets with different spaces: obs_dim/action_dim {(self.obs_dim, self.action_dim)} "
+                    f"vs {(other.obs_dim, other.action_dim)}"
+                )
+        horizon = max(d.horizon for d in datasets)
+        datasets = [d.with_horizon(horizon) for d in datasets]
+        offsets = np.cumsum([0] + [d.n_components for d in datasets[:-1]])
+        arrays = {key: np.concatenate([getattr(d, key) for d in datasets]) for key in _ARRAY_KEYS if key != "component"}
+        component = np.concatenate([d.component + off for d, off in zip(datasets, offsets, strict=True)])
+        components = [c for d in datasets for c in d.components]
+        return TrajectoryDataset(component=component, components=components, **arrays)
+
+    def select_components(self, indices: Sequence[int]) -> "TrajectoryDataset":
+        """
+        A dataset with only the given components (renumbered in the given order).
+
+        :param indices: component indices
+        :return: the sub-dataset
+        """
+        indices = [int(j) for j in indices]
+        rows = np.concatenate([self.rows(j) for j in indices]) if indices else np.empty(0, dtype=np.int64)
+        remap = {j: k for k, j in enumerate(indices)}
+        return TrajectoryDataset(
+            *(getattr(self, key)[rows] for key in _ARRAY_KEYS[:-1]),
+            np.array([remap[int(j)] for j in self.component[rows]], dtype=np.int64),
+            [self.components[j] for j in indices],
+        )
+
+    # -- persistence --------------------------------------------------------------------------------------------
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """
+        Write a compressed ``.npz`` (``.npz`` is appended when missing) atomically.
+
+        :param path: destination file
+        :return: the path written
+        """
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_name(path.name + ".npz")
+        metadata = {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "components": [c.to_json() for c in self.components],
+        }
+        arrays = {key: getattr(self, key) for key in _ARRAY_KEYS}
+        arrays["metadata"] = np.array(json.dumps(metadata))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(handle, "wb") as stream:
+                np.savez_compressed(stream, **arrays)  # type: ignore[arg-type]
+            os.replace(temporary, path)
+        except BaseException:
+            Path(temporary).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> "TrajectoryDataset":
+        """
+        Read a dataset written by :meth:`save` (no pickle is involved).
+
+        :param path: the ``.npz`` file
+        :return: the dataset
+        """
+        path = Path(path)
+        if not path.exists() and path.suffix != ".npz" and path.with_name(path.name + ".npz").exists():
+            path = path.with_name(path.name + ".npz")
+        try:
+            with np.load(path, allow_pickle=False) as archive:
+                contents = {key: archive[key] for key in archive.files}
+        except FileNotFoundError:
+            raise
+        except Exception as error:
+            raise ValueError(f"{path} is not a readable TrajectoryDataset archive: {error}") from error
+        missing = [key for key in (*_ARRAY_KEYS, "metadata") if key not in contents]
+        if missing:
+            raise ValueError(f"{path} is not a TrajectoryDataset archive: missing {missing}")
+        try:
+            metadata = json.loads(str(contents["metadata"]))
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: corrupt metadata: {error}") from error
+        if metadata.get("format") != FORMAT_NAME:
+            raise ValueError(f"{path} is not a TrajectoryDataset archive (format {metadata.get('format')!r})")
+        if metadata.get("format_version", 0) > FORMAT_VERSION:
+            raise ValueError(
+                f"{path} was written by a newer sb3_mistransfer (format version {metadata['format_version']} > "
+                f"{FORMAT_VERSION})"
+            )
+        components = [Component.from_json(c) for c in metadata["components"]]
+        return cls(*(contents[key] for key in _ARRAY_KEYS), components)
+
+    # -- construction from episodes -----------------------------------------------------------------------------
+
+    @classmethod
+    def from_episodes(
+        cls, episodes: Sequence[Mapping[str, np.ndarray]], component_of: Sequence[int], components: Sequence[Component]
+    ) -> "TrajectoryDataset":
+        """
+        Build a dataset from per-episode arrays.
+
+        :param episodes: each with ``observations (L, obs_dim)``, ``actions (L, action_dim)``, ``rewards (L,)``,
+            ``next_observations (L, obs_dim)``, ``terminated`` and ``truncated``
+        :param component_of: component index of each episode
+        :param components: component metadata
+        :return: the dataset
+        """
+        if len(episodes) != len(component_of):
+            raise ValueError(f"{len(episodes)} episodes but {len(component_of)} component indices")
+        if not episodes:
+            raise ValueError("no episodes given")
+        first = episodes[0]
+        obs_dim = np.asarray(first["observations"]).reshape(len(first["rewards"]), -1).shape[1]
+        action_dim = np.asarray(first["actions"]).reshape(len(first["rewards"]), -1).shape[1]
+        lengths = np.array([len(e["rewards"]) for e in episodes], dtype=np.int64)
+        horizon = int(lengths.max())
+        n = len(episodes)
+        obs = np.zeros((n, horizon, obs_dim))
+        actions = np.zeros((n, horizon, action_dim))
+        rewards = np.zeros((n, horizon))
+        next_obs = np.zeros((n, horizon, obs_dim))
+        for i, episode in enumerate(episodes):
+            length = lengths[i]
+            obs[i, :length] = np.asarray(episode["observations"], dtype=np.float64).reshape(length, obs_dim)
+            actions[i, :length] = np.asarray(episode["actions"], dtype=np.float64).reshape(length, action_dim)
+            rewards[i, :length] = episode["rewards"]
+            next_obs[i, :length] = np.asarray(episode["next_observations"], dtype=np.float64).reshape(length, obs_dim)
+        terminated = np.array([bool(e["terminated"]) for e in episodes])
+        truncated = np.array([bool(e["truncated"]) for e in episodes])
+        return cls(obs, actions, rewards, next_obs, lengths, terminated, truncated, np.asarray(component_of), components)
+
+
+def _episode_horizon(env: gym.Env) -> int:
+    horizon = env.spec.max_episode_steps if env.spec is not None else None
+    if horizon is None or horizon <= 0:
+        raise ValueError(
+            f"environment {env.spec.id if env.spec else env} has no finite horizon; pass max_episode_steps in the task"
+        )
+    return int(horizon)
+
+
+def collect_dataset(
+    env_id: str,
+    tasks: Sequence[Mapping[str, Any]],
+    policy_params: Sequence[Sequence[float]] | np.ndarray,
+    episodes_per_pair: int,
+    seed: int | None = None,
+    policy: str = "LinearPolicy",
+    policy_kwargs: Mapping[str, Any] | None = None,
+) -> TrajectoryDataset:
+    """
+    Collect source data: ``episodes_per_pair`` episodes for every (task, behaviour parameters) pair.
+
+    Each pair becomes one component. Episodes are generated by stepping the real environment
+    ``gym.make(env_id, **task)`` with actions sampled from the behaviour policy's density; seeds for every pair
+    are spawned from ``seed`` so the dataset is reproducible.
+
+    :param env_id: gymnasium id (its package must be imported, e.g. ``import envs``)
+    :param tasks: ``gym.make`` kwargs per source task (``max_episode_steps`` allowed)
+    :param policy_params: flat behaviour parameters theta_j, one row per policy
+    :param episodes_per_pair: episodes per (task, policy) pair
+    :param seed: random seed
+    :param policy: behaviour policy class name
+    :param policy_kwargs: its keyword arguments (features, std)
+    :return: the dataset
+    """
+    if isinstance(tasks, Mapping) or not isinstance(tasks, Sequence) or len(tasks) == 0:
+        raise ValueError("tasks must be a non-empty list of dicts of gym.make kwargs")
+    for k, task in enumerate(tasks):
+        if not isinstance(task, Mapping):
+            raise ValueError(f"tasks[{k}] must be a dict of gym.make kwargs, got {task!r}")
+    if int(episodes_per_pair) != episodes_per_pair or episodes_per_pair < 1:
+        raise ValueError(f"episodes_per_pair must be a positive integer, got {episodes_per_pair!r}")
+    params = np.asarray(policy_params, dtype=np.float64)
+    if params.ndim == 1:
+        raise ValueError("policy_params must be a list of parameter vectors, e.g. [[-0.1], [-0.2]]")
+    if params.ndim != 2 or params.shape[0] == 0 or not np.all(np.isfinite(params)):
+        raise ValueError(f"policy_params must be a non-empty 2-D array of finite values, got shape {params.shape}")
+    seeds = np.random.SeedSequence(seed).spawn(len(tasks) * params.shape[0])
+    episodes: list[dict[str, Any]] = []
+    component_of: list[int] = []
+    components: list[Component] = []
+    for k, task in enumerate(tasks):
+        make_kwargs = dict(task)
+        env = gym.make(env_id, **make_kwargs)
+        try:
+            horizon = _episode_horizon(env)
+            obs_space, action_space = env.observation_space, env.action_space
+            if not isinstance(obs_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
+                raise ValueError(f"{env_id} must have Box observation and action spaces")
+            obs_dim, action_dim = int(math.prod(obs_space.shape)), int(math.prod(action_space.shape))
+            family = density_family(policy, policy_kwargs, obs_dim, action_dim)
+            if params.shape[1] != family.n_mean_params:
+                raise ValueError(
+                    f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(policy_kwargs or {})} on "
+                    f"{env_id} has {family.n_mean_params} parameters"
+                )
+            recorded_task = dict(getattr(env.unwrapped, "task", {k: v for k, v in make_kwargs.items() if k != "max_episode_steps"}))
+            for p, theta in enumerate(params):
+                pair_seed = seeds[k * params.shape[0] + p]
+                reset_seed = int(pair_seed.generate_state(1)[0])
+                rng = np.random.default_rng(pair_seed)
+                components.append(
+                    Component(
+                        env_id=env_id,
+                        task=recorded_task,
+                        policy=policy,
+                        policy_kwargs=family.density_kwargs(),
+                        policy_params=theta,
+                        origin="source",
+                        info={"max_episode_steps": horizon},
+                    )
+                )
+                for episode in range(episodes_per_pair):
+                    episodes.append(
+                        _run_episode(env, family, theta, rng, seed=reset_seed if episode == 0 else None)
+                    )
+                    component_of.append(len(components) - 1)
+        finally:
+            env.close()
+    return TrajectoryDataset.from_episodes(episodes, component_of, components)
+
+
+def _run_episode(env: gym.Env, family: Any, theta: np.ndarray, rng: np.random.Generator, seed: int | None) -> dict[str, Any]:
+    obs, _ = env.reset(seed=seed)
+    low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
+    observations, actions, rewards, next_observations = [], [], [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        flat_obs = np.asarray(obs, dtype=np.float64).reshape(-1)
+        action = family.sample(theta, flat_obs[None], rng)[0]
+        next_obs, reward, terminated, truncated, _ = env.step(np.clip(action, low, high).reshape(env.action_space.shape))
+        observations.append(flat_obs)
+        actions.append(action)
+        rewards.append(float(reward))
+        next_observations.append(np.asarray(next_obs, dtype=np.float64).reshape(-1))
+        obs = next_obs
+    return {
+        "observations": np.array(observations),
+        "actions": np.array(actions),
+        "rewards": np.array(rewards),
+        "next_observations": np.array(next_observations),
+        "terminated": terminated,
+        "truncated": truncated,
+    }

@@ -1,0 +1,211 @@
+"""
+Regression control variates for MIS estimators (Section 3.3, eq. 8) and their per-decision version.
+
+The control variates are the mixture components, ``psi_g = q_g / q_alpha - 1`` (one column per component or per
+group of components: any mixture of proposals integrates to one, so every group gives a zero-mean column under
+``q_alpha``), and the baseline ``w g_d`` whose mean is zero too. Per gradient coordinate the estimate is
+``mean(y - X beta)`` with ``beta`` from least squares of ``y`` on ``X``.
+
+Fitting ``beta`` on the data it is applied to ("insample", the authors' code) biases the estimate towards zero
+for small datasets; "crossfit" fits ``beta`` on the other folds and averages held-out residuals per component,
+weighted by ``alpha_j = n_j / n``, so that the control variates keep mean exactly zero and the estimate stays
+unbiased. Folds are stratified by component: fold = (index of the trajectory within its component) mod K.
+"""
+
+from typing import Literal
+
+import numpy as np
+
+CVFit = Literal["crossfit", "insample"]
+
+# Singular values below this fraction of the largest (after scaling columns to unit norm) count as zero: such
+# directions carry no usable regressor, and keeping them would fit rounding noise.
+_RELATIVE_RANK_TOLERANCE = 1e-10
+_PROBLEMS_PER_CHUNK = 256
+
+
+def component_folds(component: np.ndarray, n_folds: int) -> np.ndarray:
+    """
+    Fold index of every trajectory: its index within its component (in data order) modulo ``n_folds``.
+
+    :param component: component index of each trajectory ``(n,)``
+    :param n_folds: number of folds
+    :return: fold index ``(n,)``
+    """
+    component = np.asarray(component)
+    folds = np.empty(component.shape[0], dtype=np.int64)
+    for j in np.unique(component):
+        rows = np.flatnonzero(component == j)
+        folds[rows] = np.arange(rows.shape[0]) % n_folds
+    return folds
+
+
+def effective_folds(component: np.ndarray, n_folds: int) -> int:
+    """
+    Number of folds actually used: every fold must hold every component, so at most the smallest component size.
+
+    :param component: component index of each trajectory ``(n,)``
+    :param n_folds: requested number of folds (>= 2)
+    :return: ``min(n_folds, min_j n_j)``
+    :raises ValueError: when some component has fewer than 2 trajectories (cross-fitting impossible)
+    """
+    if n_folds < 2:
+        raise ValueError(f"cv_folds must be at least 2 for cross-fitting, got {n_folds}")
+    counts = np.unique(np.asarray(component), return_counts=True)[1]
+    smallest = int(counts.min()) if counts.size else 0
+    if smallest < 2:
+        raise ValueError(
+            "cross-fitted control variates need at least 2 trajectories in every component (each fold must hold "
+            f"every component), but a component has {smallest}; collect more episodes per component "
+            "(n_min >= 2, episodes_per_pair >= 2) or use cv_fit='insample'"
+        )
+    return min(n_folds, smallest)
+
+
+def _least_squares(targets: np.ndarray, design: np.ndarray) -> np.ndarray:
+    """Minimum-norm least-squares coefficients of many problems: targets ``(B, n)``, design ``(B, n, p)``."""
+    norms = np.sqrt(np.einsum("bnp,bnp->bp", design, design))
+    scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
+    coefficients = np.empty(design.shape[::2], dtype=np.float64)
+    for start in range(0, design.shape[0], _PROBLEMS_PER_CHUNK):
+        chunk = slice(start, start + _PROBLEMS_PER_CHUNK)
+        scaled = design[chunk] * scale[chunk, None, :]
+        pinv = np.linalg.pinv(scaled, rtol=_RELATIVE_RANK_TOLERANCE)
+        coefficients[chunk] = np.einsum("bpn,bn->bp", pinv, targets[chunk]) * scale[chunk]
+    return coefficients
+
+
+def _drop_dependent_column(cv_columns: np.ndarray, alpha_groups: np.ndarray) -> np.ndarray:
+    # sum_g alpha_g psi_g == 0 exactly: drop the column of the largest group to remove the collinearity before
+    # the solver sees it (least-squares residuals do not depend on which one is dropped). With one group, psi == 0.
+    if cv_columns.shape[-1] != alpha_groups.shape[0]:
+        raise ValueError(f"{cv_columns.shape[-1]} control-variate columns but {alpha_groups.shape[0]} group proportions")
+    if alpha_groups.shape[0] == 0:
+        return cv_columns
+    keep = np.ones(cv_columns.shape[-1], dtype=bool)
+    keep[int(np.argmax(alpha_groups))] = False
+    return cv_columns[..., keep]
+
+
+def fit_residual_means(
+    targets: np.ndarray,
+    design: np.ndarray,
+    component: np.ndarray,
+    alpha: np.ndarray,
+    fit: CVFit = "crossfit",
+    n_folds: int = 5,
+) -> np.ndarray:
+    """
+    Control-variate estimates ``mean(y - X beta)`` of many regression problems sharing the same trajectories.
+
+    :param targets: ``(B, n)`` one row per problem
+    :param design: ``(B, n, p)`` control variates of each problem
+    :param component: component index per trajectory ``(n,)`` (0..M-1)
+    :param alpha: component proportions ``(M,)`` (n_j / n)
+    :param fit: ``"crossfit"`` (unbiased) or ``"insample"``
+    :param n_folds: requested folds for cross-fitting
+    :return: ``(B,)`` estimates
+    """
+    n = targets.shape[1]
+    if n == 0:
+        raise ValueError("cannot estimate a gradient from zero trajectories")
+    if fit == "insample":
+        beta = _least_squares(targets, design)
+        return np.mean(targets - np.einsum("bnp,bp->bn", design, beta), axis=1)
+    if fit != "crossfit":
+        raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
+    folds_used = effective_folds(component, n_folds)
+    folds = component_folds(component, folds_used)
+    n_components = alpha.shape[0]
+    estimate = np.zeros(targets.shape[0])
+    for fold in range(folds_used):
+        held_out = folds == fold
+        train = ~held_out
+        beta = _least_squares(targets * train, design * train[None, :, None])
+        residuals = targets[:, held_out] - np.einsum("bnp,bp->bn", design[:, held_out], beta)
+        held_component = component[held_out]
+        # Per-component means of the held-out residuals, recombined with alpha_j (the mixture q_alpha).
+        sums = np.zeros((targets.shape[0], n_components))
+        np.add.at(sums.T, held_component, residuals.T)
+        counts = np.bincount(held_component, minlength=n_components)
+        present = counts > 0
+        estimate += (sums[:, present] / counts[present]) @ alpha[present]
+    return estimate / folds_used
+
+
+def cv_gradient(
+    weights: np.ndarray,
+    score_sums: np.ndarray,
+    returns: np.ndarray,
+    cv_columns: np.ndarray,
+    alpha_groups: np.ndarray,
+    component: np.ndarray,
+    alpha: np.ndarray,
+    fit: CVFit = "crossfit",
+    n_folds: int = 5,
+) -> np.ndarray:
+    """
+    MIS estimator with regression control variates (eq. 8).
+
+    Per coordinate d: ``y = w g_d R``, ``X = [psi_1 .. psi_K, w g_d]``.
+
+    :param weights: balance-heuristic weights ``(n,)``
+    :param score_sums: ``(n, d)``
+    :param returns: ``(n,)``
+    :param cv_columns: mixture control variates ``psi_g = q_g / q_alpha - 1`` ``(n, K)``
+    :param alpha_groups: proportion of trajectories in each group ``(K,)`` (to drop the collinear column)
+    :param component: component index per trajectory ``(n,)``
+    :param alpha: component proportions ``(M,)``
+    :param fit: ``"crossfit"`` or ``"insample"``
+    :param n_folds: folds for cross-fitting
+    :return: gradient estimate ``(d,)``
+    """
+    weighted_scores = (weights[:, None] * score_sums).T  # (d, n)
+    targets = weighted_scores * returns[None, :]
+    psi = _drop_dependent_column(cv_columns, alpha_groups)
+    design = np.concatenate(
+        [np.broadcast_to(psi, (targets.shape[0], *psi.shape)), weighted_scores[:, :, None]], axis=2
+    )
+    return fit_residual_means(targets, design, component, alpha, fit, n_folds)
+
+
+def pdcv_gradient(
+    weights: np.ndarray,
+    cumulative_scores: np.ndarray,
+    discounted_rewards: np.ndarray,
+    cv_columns: np.ndarray,
+    alpha_groups: np.ndarray,
+    component: np.ndarray,
+    alpha: np.ndarray,
+    fit: CVFit = "crossfit",
+    n_folds: int = 5,
+) -> np.ndarray:
+    """
+    Per-decision MIS estimator with control variates: one regression per (t, d), summed over t.
+
+    ``y_{i} = w_{i,t} G_{i,t,d} gamma^t r_{i,t}``, ``X = [psi_{1,t} .. psi_{K,t}, w_{i,t} G_{i,t,d}]`` with prefix
+    control variates. Prefix quantities of a trajectory that ended before ``t`` stay frozen at its last step
+    (they are functions of the stopped trajectory, which keeps every column's mean zero).
+
+    :param weights: per-decision balance-heuristic weights ``(n, T)``
+    :param cumulative_scores: ``(n, T, d)``
+    :param discounted_rewards: ``(n, T)``
+    :param cv_columns: prefix control variates ``(n, T, K)``
+    :param alpha_groups: group proportions ``(K,)``
+    :param component: component index per trajectory ``(n,)``
+    :param alpha: component proportions ``(M,)``
+    :param fit: ``"crossfit"`` or ``"insample"``
+    :param n_folds: folds for cross-fitting
+    :return: gradient estimate ``(d,)``
+    """
+    n, horizon, dim = cumulative_scores.shape
+    weighted_scores = weights[:, :, None] * cumulative_scores  # (n, T, d)
+    targets = weighted_scores * discounted_rewards[:, :, None]
+    psi = _drop_dependent_column(cv_columns, alpha_groups)  # (n, T, K')
+    # Problems indexed by (t, d): targets (T*d, n), design (T*d, n, K'+1).
+    targets_b = targets.transpose(1, 2, 0).reshape(horizon * dim, n)
+    psi_b = np.broadcast_to(psi.transpose(1, 0, 2)[:, None], (horizon, dim, n, psi.shape[2]))
+    baseline_b = weighted_scores.transpose(1, 2, 0)[..., None]
+    design = np.concatenate([psi_b, baseline_b], axis=3).reshape(horizon * dim, n, psi.shape[2] + 1)
+    per_problem = fit_residual_means(targets_b, design, component, alpha, fit, n_folds)
+    return per_problem.reshape(horizon, dim).sum(axis=0)

@@ -8,11 +8,13 @@ Stochasticity, so that an exact transition density exists: Gaussian noise of std
 two velocity components only. The positions are a deterministic function of the previous state
 (``x' = x + τ ẋ``, ``ϑ' = ϑ + τ ϑ̇``), identical in every task, so in a likelihood ratio they cancel; ``log_prob``
 therefore returns the Gaussian log-density of the two velocities and ``-inf`` when an observed position is not
-the deterministic one (tolerance ``1e-9 (1 + |value|)``).
+the deterministic one (tolerance ``1e-6 (1 + |value|)``: far below the ``τ |ẋ|`` a position moves per step, yet
+above the round-off of observations that went through float32 storage).
 
 The authors' research code instead steps deterministically and weights with a Gaussian pseudo-likelihood
-over all four components: ``pseudo_likelihood_std`` reproduces this (``noise_std`` then defaults to, and must be, 0);
-that ``log_prob`` is *not* the density of the env's transitions.
+over all four components, ``N(s'; f(s, a), 0.09 I)``: ``pseudo_likelihood_std=0.3`` reproduces this (``noise_std``
+then defaults to, and must be, 0). That ``log_prob`` is *not* the density of the env's transitions (these are
+Dirac), so the resulting importance weights are a heuristic kept only for comparison with the paper.
 """
 
 import math
@@ -36,7 +38,8 @@ from envs.common import (
 )
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
-_POSITION_RTOL = 1e-9
+# Positions are deterministic; the tolerance only absorbs round-off (float32 storage: ~1e-7 relative).
+_POSITION_RTOL = 1e-6
 X_THRESHOLD = 2.4
 THETA_THRESHOLD = 12.0 * 2.0 * math.pi / 360.0
 #: nominal velocity bound of the observation space (the Gaussian noise is unbounded in principle; reaching it

@@ -5,7 +5,9 @@ speed ``u = ā l (1 + ε)``, ``ε ~ N(0, sigma²)`` truncated to ``|ε| <= 1``; 
 ``u² / (2 d)``: ``x' = x - u² / (2 d)``. Outcome (function of ``x'`` and the task's hole size ``D`` and friction
 ``rho`` only): ``x' > 0`` short, reward -1, continue; ``-(2D - r_b)² g / (4 r_b d) <= x' <= 0`` holed, reward 0,
 terminated; otherwise overshot and lost, reward -100, terminated. ``x' < 0`` is the (virtual) position past
-the hole, so the observation space extends below 0.
+the hole, so the observation space extends below 0, down to the fixed ``MIN_POSITION = -1000`` m. The bound is
+the same for every task (sources and target must share one observation space); a task whose strongest shot
+(``ā = 5``, ``ε = 1`` from ``x = 0``) could roll further is rejected.
 """
 
 import math
@@ -32,6 +34,8 @@ GRAVITY = 9.81
 BALL_RADIUS = 0.02135
 MIN_ACTION, MAX_ACTION = 1e-5, 5.0
 MAX_DISTANCE = 20.0
+#: lower bound of the observation space (virtual position past the hole), shared by every task
+MIN_POSITION = -1000.0
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 # Round-off allowed at the far end of the support (Δ = 4k, i.e. ε = +1).
 _SUPPORT_RTOL = 1e-9
@@ -130,7 +134,9 @@ class MinigolfEnv(MisTransferEnv):
     Minigolf putting task (see the module docstring). ``gamma = 1.0``; registered with ``max_episode_steps=20``.
 
     :param putter_length: putter length ``l`` (> 0; paper range [0.7, 1.0], target 1.0)
-    :param friction: rolling friction ``rho`` (> 0; paper range [0.065, 0.196], target 0.131)
+    :param friction: rolling friction ``rho`` (> 0; paper range [0.065, 0.196], target 0.131). Together
+        ``putter_length² / friction <= 140`` is required, so that the strongest shot ends inside the shared
+        observation box ``[MIN_POSITION, 20] = [-1000, 20]`` (the paper's ranges need at most 15.4)
     :param hole_size: hole size ``D`` (paper range [0.10, 0.15], target 0.10); must exceed the ball diameter
         ``2 r_b = 0.0427`` so the ball fits
     :param noise_std: std of the relative speed noise (>= 0; 0 is deterministic and has no density)
@@ -155,9 +161,15 @@ class MinigolfEnv(MisTransferEnv):
         self.hole_size = check_scalar("hole_size", hole_size, positive=True)
         if self.hole_size <= 2.0 * BALL_RADIUS:
             raise ValueError(f"hole_size must exceed the ball diameter {2.0 * BALL_RADIUS}, got {self.hole_size}")
-        # 1% margin below the smallest reachable position keeps every terminal x' inside the box.
-        low = 1.01 * self.transition_model.min_next_position
-        self.observation_space = spaces.Box(low, MAX_DISTANCE, shape=(1,), dtype=np.float64)
+        if self.transition_model.min_next_position < MIN_POSITION:
+            raise ValueError(
+                f"putter_length={self.transition_model.putter_length} with friction={self.transition_model.friction} lets "
+                f"the ball roll to x' = {self.transition_model.min_next_position:.1f}, below the observation bound "
+                f"{MIN_POSITION}; need putter_length**2 / friction <= "
+                f"{-MIN_POSITION * 2.0 * 5.0 / 7.0 * GRAVITY / (2.0 * MAX_ACTION) ** 2:.1f}"
+            )
+        # One box for every task, so sources and target share their observation space.
+        self.observation_space = spaces.Box(MIN_POSITION, MAX_DISTANCE, shape=(1,), dtype=np.float64)
         self.action_space = spaces.Box(MIN_ACTION, MAX_ACTION, shape=(1,), dtype=np.float32)
         self._task = {**self.transition_model.params(), "hole_size": self.hole_size}
 

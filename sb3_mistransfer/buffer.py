@@ -134,7 +134,7 @@ class TrajectoryBuffer:
         }
         if old is not None:
             for key, array in old.items():
-                index = (slice(0, self.n),) + tuple(slice(0, s) for s in array.shape[2:])
+                index = (slice(0, self.n),) + (slice(None),) * min(array.ndim - 1, 1) + tuple(slice(0, s) for s in array.shape[2:])
                 arrays[key][index] = array[index]
         self._arrays = arrays
         self._capacity = capacity
@@ -348,8 +348,7 @@ class TrajectoryBuffer:
         self.components.append(state)
         self.n = stop
         # Policy part of the new rows under every earlier component, and of all rows under the new one.
-        for comp in self.components[:-1]:
-            self._accumulate(rows, comp, self._policy_prefix(comp.family, comp.params, obs, act, mask))
+        self._accumulate_many(rows, self.components[:-1], obs, act, mask)
         if start:
             old = slice(0, start)
             old_prefix = self._policy_prefix(
@@ -407,6 +406,33 @@ class TrajectoryBuffer:
         else:
             full = log_weighted + arrays["model_prefix"][rows, :, comp.task_index]
             arrays["source_mixture"][rows] = np.logaddexp(arrays["source_mixture"][rows], full)
+
+    def _accumulate_many(
+        self, rows: slice, comps: list[_ComponentState], obs: np.ndarray, act: np.ndarray, mask: np.ndarray
+    ) -> None:
+        """:meth:`_accumulate` of the same rows under many components, vectorised over components sharing a density."""
+        by_family: dict[str, list[_ComponentState]] = {}
+        for comp in comps:
+            signature = repr((comp.family.feature_map.config(), comp.family.log_std.tobytes(), comp.family.action_dim))
+            by_family.setdefault(signature, []).append(comp)
+        arrays = self._arrays
+        for members in by_family.values():
+            family = members[0].family
+            per_step = family.log_prob_many(np.stack([c.params for c in members]), obs, act)  # (n, T, m)
+            per_step[~mask] = 0.0
+            log_weighted = np.cumsum(per_step, axis=1) + np.log([c.size for c in members])
+            groups = np.array([c.group for c in members])
+            for group in np.unique(groups):
+                gp = arrays["group_policy"]
+                gp[rows, :, group] = np.logaddexp(gp[rows, :, group], np.logaddexp.reduce(log_weighted[:, :, groups == group], axis=2))
+            is_target = np.array([self.tasks[c.task_index].is_target for c in members])
+            if is_target.any():
+                target_part = np.logaddexp.reduce(log_weighted[:, :, is_target], axis=2)
+                arrays["target_policy_mixture"][rows] = np.logaddexp(arrays["target_policy_mixture"][rows], target_part)
+            if (~is_target).any():
+                tasks = np.array([c.task_index for c in members])[~is_target]
+                full = log_weighted[:, :, ~is_target] + arrays["model_prefix"][rows][:, :, tasks]
+                arrays["source_mixture"][rows] = np.logaddexp(arrays["source_mixture"][rows], np.logaddexp.reduce(full, axis=2))
 
     def _target_rewards(
         self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray, raw: np.ndarray, mask: np.ndarray, is_target: bool
@@ -469,7 +495,15 @@ class TrajectoryBuffer:
 
     def _current(self, family: LinearGaussianFamily, params: np.ndarray) -> dict[str, Any]:
         """Policy prefix log-density and cumulative scores at ``params``, computed once per (params, data)."""
-        key = repr((np.asarray(params, dtype=np.float64).tobytes(), family.log_std.tobytes(), family.feature_map.config()))
+        # Everything the prefix and the scores depend on, incl. whether the scores carry log-std terms.
+        key = repr(
+            (
+                np.asarray(params, dtype=np.float64).tobytes(),
+                family.log_std.tobytes(),
+                family.feature_map.config(),
+                family.learn_log_std,
+            )
+        )
         cache = self._policy_cache
         if cache.get("key") != key:
             cache.clear()

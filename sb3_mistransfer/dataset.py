@@ -419,6 +419,8 @@ class TrajectoryDataset:
             metadata = json.loads(str(contents["metadata"]))
         except json.JSONDecodeError as error:
             raise ValueError(f"{path}: corrupt metadata: {error}") from error
+        if not isinstance(metadata, dict):
+            raise ValueError(f"{path}: corrupt metadata: expected a JSON object, got {type(metadata).__name__}")
         if metadata.get("format") != FORMAT_NAME:
             raise ValueError(f"{path} is not a TrajectoryDataset archive (format {metadata.get('format')!r})")
         if metadata.get("format_version", 0) > FORMAT_VERSION:
@@ -426,6 +428,8 @@ class TrajectoryDataset:
                 f"{path} was written by a newer sb3_mistransfer (format version {metadata['format_version']} > "
                 f"{FORMAT_VERSION})"
             )
+        if not isinstance(metadata.get("components"), list) or not all(isinstance(c, dict) for c in metadata["components"]):
+            raise ValueError(f"{path}: corrupt metadata: 'components' must be a list of component records")
         components = [Component.from_json(c) for c in metadata["components"]]
         return cls(*(contents[key] for key in _ARRAY_KEYS), components)
 

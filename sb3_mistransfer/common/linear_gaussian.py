@@ -129,6 +129,23 @@ class LinearGaussianFamily:
         standardized = (actions - self.mean(theta, obs, features)) * np.exp(-self.log_std)
         return -0.5 * np.sum(standardized**2, axis=-1) - float(np.sum(self.log_std)) - 0.5 * self.action_dim * _LOG_2PI
 
+    def log_prob_many(self, thetas: np.ndarray, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """
+        Log-densities under several parameter vectors at once (same features and std).
+
+        :param thetas: ``(m, n_mean_params)`` flat mean parameters
+        :param obs: ``(..., obs_dim)``
+        :param actions: unclipped actions ``(..., action_dim)``
+        :return: ``(..., m)``
+        """
+        thetas = np.asarray(thetas, dtype=np.float64)
+        if thetas.ndim != 2 or thetas.shape[1] != self.n_mean_params:
+            raise ValueError(f"thetas must have shape (m, {self.n_mean_params}), got {thetas.shape}")
+        gains = thetas.reshape(thetas.shape[0], self.action_dim, self.feature_map.n_features)
+        means = np.einsum("...f,maf->...ma", self.feature_map(obs), gains)
+        standardized = (np.asarray(actions, dtype=np.float64)[..., None, :] - means) * np.exp(-self.log_std)
+        return -0.5 * np.sum(standardized**2, axis=-1) - float(np.sum(self.log_std)) - 0.5 * self.action_dim * _LOG_2PI
+
     def score(
         self, theta: np.ndarray, obs: np.ndarray, actions: np.ndarray, features: np.ndarray | None = None
     ) -> np.ndarray:

@@ -21,7 +21,6 @@ CVFit = Literal["crossfit", "insample"]
 # Singular values below this fraction of the largest (after scaling columns to unit norm) count as zero: such
 # directions carry no usable regressor, and keeping them would fit rounding noise.
 _RELATIVE_RANK_TOLERANCE = 1e-10
-_PROBLEMS_PER_CHUNK = 256
 
 
 def component_folds(component: np.ndarray, n_folds: int) -> np.ndarray:
@@ -62,17 +61,44 @@ def effective_folds(component: np.ndarray, n_folds: int) -> int:
     return min(n_folds, smallest)
 
 
+def _qr_factor(targets: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Compress a block of rows of many least-squares problems without changing their solutions.
+
+    With ``X = Q R`` (thin QR), ``||y - X b||^2 = ||Q^T y - R b||^2 + const``, so stacking ``(R, Q^T y)`` of several
+    row blocks gives a tiny problem with the same solution set as the stacked rows: cross-fitting then costs one
+    QR per fold instead of one full-size solve per held-out fold.
+
+    :param targets: ``(B, m)``
+    :param design: ``(B, m, p)``
+    :return: ``R (B, k, p)``, ``Q^T y (B, k)`` with ``k = min(m, p)``, and squared column norms ``(B, p)``
+    """
+    q, r = np.linalg.qr(design)
+    return r, np.einsum("bmk,bm->bk", q, targets), np.einsum("bmp,bmp->bp", design, design)
+
+
+def _solve_factored(
+    factors: list[np.ndarray], projected: list[np.ndarray], squared_norms: np.ndarray
+) -> np.ndarray:
+    """
+    Minimum-norm least-squares coefficients (in unit-norm column scaling) of problems given by stacked QR blocks.
+
+    :param factors: ``R`` blocks ``(B, k_i, p)``
+    :param projected: matching ``Q^T y`` blocks ``(B, k_i)``
+    :param squared_norms: squared column norms of the full design ``(B, p)``
+    :return: coefficients ``(B, p)``
+    """
+    norms = np.sqrt(squared_norms)
+    scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
+    stacked = np.concatenate(factors, axis=1) * scale[:, None, :]
+    pinv = np.linalg.pinv(stacked, rtol=_RELATIVE_RANK_TOLERANCE)
+    return np.einsum("bpk,bk->bp", pinv, np.concatenate(projected, axis=1)) * scale
+
+
 def _least_squares(targets: np.ndarray, design: np.ndarray) -> np.ndarray:
     """Minimum-norm least-squares coefficients of many problems: targets ``(B, n)``, design ``(B, n, p)``."""
-    norms = np.sqrt(np.einsum("bnp,bnp->bp", design, design))
-    scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
-    coefficients = np.empty(design.shape[::2], dtype=np.float64)
-    for start in range(0, design.shape[0], _PROBLEMS_PER_CHUNK):
-        chunk = slice(start, start + _PROBLEMS_PER_CHUNK)
-        scaled = design[chunk] * scale[chunk, None, :]
-        pinv = np.linalg.pinv(scaled, rtol=_RELATIVE_RANK_TOLERANCE)
-        coefficients[chunk] = np.einsum("bpn,bn->bp", pinv, targets[chunk]) * scale[chunk]
-    return coefficients
+    r, projected, squared = _qr_factor(targets, design)
+    return _solve_factored([r], [projected], squared)
 
 
 def _drop_dependent_column(cv_columns: np.ndarray, alpha_groups: np.ndarray) -> np.ndarray:
@@ -118,10 +144,13 @@ def fit_residual_means(
     folds = component_folds(component, folds_used)
     n_components = alpha.shape[0]
     estimate = np.zeros(targets.shape[0])
+    blocks = [_qr_factor(targets[:, folds == fold], design[:, folds == fold]) for fold in range(folds_used)]
     for fold in range(folds_used):
         held_out = folds == fold
-        train = ~held_out
-        beta = _least_squares(targets * train, design * train[None, :, None])
+        train_blocks = [block for other, block in enumerate(blocks) if other != fold]
+        beta = _solve_factored(
+            [b[0] for b in train_blocks], [b[1] for b in train_blocks], sum(b[2] for b in train_blocks)
+        )
         residuals = targets[:, held_out] - np.einsum("bnp,bp->bn", design[:, held_out], beta)
         held_component = component[held_out]
         # Per-component means of the held-out residuals, recombined with alpha_j (the mixture q_alpha).

@@ -29,7 +29,8 @@ def _scaled_moments(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
 def _ess_columns(weights: np.ndarray) -> np.ndarray:
     n = weights.shape[0]
     scale, _, _, v = _scaled_moments(weights)
-    inv_s2 = 1.0 / scale**2
+    inv_s = 1.0 / scale
+    inv_s2 = inv_s * inv_s  # may underflow to 0 (ESS ~ 0), but never overflows like 1 / scale**2 would
     return (n * inv_s2) / (inv_s2 + v)  # = n / (1 + Var)
 
 
@@ -85,8 +86,13 @@ def _batch_sizes(weights: np.ndarray, n_min: int, ess_min: float) -> np.ndarray:
     # c = (mean(w^3) + 3 (1 - mean(w))) / (1 + Var)^2, divided through by s^4 to stay finite
     c = (mean_u3 * inv_s + 3.0 * (inv_s**4 - mean_u * inv_s**3)) / (inv_s**2 + v) ** 2
     shortfall = ess_min - (n * inv_s**2) / (inv_s**2 + v)
-    # c > 0 for non-negative weights (mean(w^3) >= mean(w)^3 and x^3 - 3x + 3 >= 1 for x >= 0)
-    n0_prime = np.ceil(np.maximum(shortfall, 0.0) / np.minimum(1.0, c))
+    # c > 0 for non-negative weights (mean(w^3) >= mean(w)^3 and x^3 - 3x + 3 >= 1 for x >= 0), but for huge
+    # weights it can be tiny (or underflow to 0): divide only where the quotient stays below the cap, which
+    # applies everywhere else anyway (no overflow or division-by-zero warnings).
+    shortfall = np.maximum(shortfall, 0.0)
+    denominator = np.minimum(1.0, c)
+    bounded = (shortfall <= cap * denominator) & (denominator > 0)
+    n0_prime = np.ceil(np.divide(shortfall, denominator, out=np.full_like(denominator, float(cap)), where=bounded))
     return np.where(shortfall <= 0, n_min, np.maximum(n_min, np.minimum(cap, n0_prime))).astype(np.int64)
 
 

@@ -1,8 +1,9 @@
+"""Fixtures of the env tests (this directory is not a package: see envs_testing.py)."""
+
 from typing import Any
 
 import pytest
-
-from .helpers import CASES
+from envs_testing import CASES
 
 
 @pytest.fixture(params=sorted(CASES))

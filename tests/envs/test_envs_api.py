@@ -9,11 +9,11 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from envs_testing import CARTPOLE, CASES, LQG1D, LQR, MINIGOLF, OTHER_TASKS, make_unwrapped, wide_action
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import envs
-from .helpers import CARTPOLE, CASES, LQG1D, LQR, MINIGOLF, OTHER_TASKS, make_unwrapped, wide_action
 
 # The paper's action ranges (±8 for LQG, [1e-5, 5] for minigolf) are deliberately not [-1, 1]: both checkers
 # recommend a normalised box for these envs only, and nothing else may be emitted.
@@ -39,16 +39,23 @@ def test_reimport_does_not_warn() -> None:
     assert gym.spec(LQG1D).max_episode_steps == 20
 
 
+# gymnasium's checker also notes that a gym.make env is wrapped (it recommends checking env.unwrapped).
+WRAPPED_WARNING = "is different from the unwrapped version"
+
+
+@pytest.mark.parametrize("wrapped", [False, True], ids=["unwrapped", "gym.make"])
 @pytest.mark.parametrize("checker", [gym_check_env, sb3_check_env], ids=["gymnasium", "sb3"])
-def test_env_checkers(case, checker) -> None:
+def test_env_checkers(case, checker, wrapped) -> None:
     env_id, kwargs = case
+    env = gym.make(env_id, **kwargs)
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
-        checker(gym.make(env_id, **kwargs).unwrapped)
+        checker(env if wrapped else env.unwrapped)
     messages = [str(w.message) for w in record]
-    unexpected = [m for m in messages if not any(p in m for p in ACTION_RANGE_WARNINGS)]
-    assert unexpected == []
-    assert (len(messages) == 0) == (env_id in NORMALIZED_ACTIONS)
+    expected = ACTION_RANGE_WARNINGS + ((WRAPPED_WARNING,) if wrapped and checker is gym_check_env else ())
+    assert [m for m in messages if not any(p in m for p in expected)] == []
+    range_warnings = [m for m in messages if any(p in m for p in ACTION_RANGE_WARNINGS)]
+    assert (len(range_warnings) == 0) == (env_id in NORMALIZED_ACTIONS)
 
 
 def test_spaces(case) -> None:
@@ -209,6 +216,8 @@ BAD_KWARGS = [
     (MINIGOLF, {"hole_size": 0.03}, "hole_size"),
     (MINIGOLF, {"hole_size": float("nan")}, "hole_size"),
     (MINIGOLF, {"noise_std": -0.3}, "noise_std"),
+    (MINIGOLF, {"putter_length": 4.0, "friction": 0.1}, "putter_length"),  # would roll past the observation bound
+    (MINIGOLF, {"putter_length": 1.0, "friction": 0.005}, "friction"),
 ]
 
 

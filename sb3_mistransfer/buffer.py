@@ -134,7 +134,9 @@ class TrajectoryBuffer:
         }
         if old is not None:
             for key, array in old.items():
-                index = (slice(0, self.n),) + (slice(None),) * min(array.ndim - 1, 1) + tuple(slice(0, s) for s in array.shape[2:])
+                index = (
+                    (slice(0, self.n),) + (slice(None),) * min(array.ndim - 1, 1) + tuple(slice(0, s) for s in array.shape[2:])
+                )
                 arrays[key][index] = array[index]
         self._arrays = arrays
         self._capacity = capacity
@@ -424,7 +426,9 @@ class TrajectoryBuffer:
             groups = np.array([c.group for c in members])
             for group in np.unique(groups):
                 gp = arrays["group_policy"]
-                gp[rows, :, group] = np.logaddexp(gp[rows, :, group], np.logaddexp.reduce(log_weighted[:, :, groups == group], axis=2))
+                gp[rows, :, group] = np.logaddexp(
+                    gp[rows, :, group], np.logaddexp.reduce(log_weighted[:, :, groups == group], axis=2)
+                )
             is_target = np.array([self.tasks[c.task_index].is_target for c in members])
             if is_target.any():
                 target_part = np.logaddexp.reduce(log_weighted[:, :, is_target], axis=2)
@@ -432,7 +436,9 @@ class TrajectoryBuffer:
             if (~is_target).any():
                 tasks = np.array([c.task_index for c in members])[~is_target]
                 full = log_weighted[:, :, ~is_target] + arrays["model_prefix"][rows][:, :, tasks]
-                arrays["source_mixture"][rows] = np.logaddexp(arrays["source_mixture"][rows], np.logaddexp.reduce(full, axis=2))
+                arrays["source_mixture"][rows] = np.logaddexp(
+                    arrays["source_mixture"][rows], np.logaddexp.reduce(full, axis=2)
+                )
 
     def _target_rewards(
         self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray, raw: np.ndarray, mask: np.ndarray, is_target: bool

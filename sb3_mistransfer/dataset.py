@@ -163,9 +163,7 @@ class TrajectoryDataset:
     def _validate(self) -> None:  # noqa: C901
         obs, actions = self.observations, self.actions
         if obs.ndim != 3 or actions.ndim != 3:
-            raise ValueError(
-                f"observations and actions must be (N, T, dim) arrays, got {obs.shape} and {actions.shape}"
-            )
+            raise ValueError(f"observations and actions must be (N, T, dim) arrays, got {obs.shape} and {actions.shape}")
         n, horizon = obs.shape[:2]
         expected = {
             "actions": (n, horizon, actions.shape[2]),
@@ -538,7 +536,9 @@ def collect_dataset(
                     f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(policy_kwargs or {})} on "
                     f"{env_id} has {family.n_mean_params} parameters"
                 )
-            recorded_task = dict(getattr(env.unwrapped, "task", {k: v for k, v in make_kwargs.items() if k != "max_episode_steps"}))
+            recorded_task = dict(
+                getattr(env.unwrapped, "task", {k: v for k, v in make_kwargs.items() if k != "max_episode_steps"})
+            )
             for p, theta in enumerate(params):
                 pair_seed = seeds[k * params.shape[0] + p]
                 reset_seed = int(pair_seed.generate_state(1)[0])
@@ -555,9 +555,7 @@ def collect_dataset(
                     )
                 )
                 for episode in range(episodes_per_pair):
-                    episodes.append(
-                        _run_episode(env, family, theta, rng, seed=reset_seed if episode == 0 else None)
-                    )
+                    episodes.append(_run_episode(env, family, theta, rng, seed=reset_seed if episode == 0 else None))
                     component_of.append(len(components) - 1)
         finally:
             env.close()

@@ -146,9 +146,7 @@ class LinearGaussianFamily:
         standardized = (np.asarray(actions, dtype=np.float64)[..., None, :] - means) * np.exp(-self.log_std)
         return -0.5 * np.sum(standardized**2, axis=-1) - float(np.sum(self.log_std)) - 0.5 * self.action_dim * _LOG_2PI
 
-    def score(
-        self, theta: np.ndarray, obs: np.ndarray, actions: np.ndarray, features: np.ndarray | None = None
-    ) -> np.ndarray:
+    def score(self, theta: np.ndarray, obs: np.ndarray, actions: np.ndarray, features: np.ndarray | None = None) -> np.ndarray:
         """
         ``grad log pi``: ``(a - mu)_k phi_f / sigma_k^2`` for the mean, ``((a - mu)^2 / sigma^2 - 1)`` for log-std.
 
@@ -202,7 +200,10 @@ def linear_gaussian_family(
     kwargs = dict(policy_kwargs or {})
     unknown = set(kwargs) - _DENSITY_KEYS - _IGNORED_KEYS
     if unknown:
-        raise ValueError(f"unknown LinearPolicy policy_kwargs {sorted(unknown)}; expected a subset of {sorted(_DENSITY_KEYS | _IGNORED_KEYS)}")
+        raise ValueError(
+            f"unknown LinearPolicy policy_kwargs {sorted(unknown)}; "
+            f"expected a subset of {sorted(_DENSITY_KEYS | _IGNORED_KEYS)}"
+        )
     feature_map = FeatureMap(
         kwargs.get("features", "identity"),
         obs_dim,
@@ -218,7 +219,9 @@ def linear_gaussian_family(
 POLICY_FAMILIES = {"LinearPolicy": linear_gaussian_family}
 
 
-def density_family(policy: str, policy_kwargs: Mapping[str, Any] | None, obs_dim: int, action_dim: int) -> LinearGaussianFamily:
+def density_family(
+    policy: str, policy_kwargs: Mapping[str, Any] | None, obs_dim: int, action_dim: int
+) -> LinearGaussianFamily:
     """
     Density family of a recorded behaviour policy (class name + kwargs).
 

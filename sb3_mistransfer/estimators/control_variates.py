@@ -77,9 +77,7 @@ def _qr_factor(targets: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.
     return r, np.einsum("bmk,bm->bk", q, targets), np.einsum("bmp,bmp->bp", design, design)
 
 
-def _solve_factored(
-    factors: list[np.ndarray], projected: list[np.ndarray], squared_norms: np.ndarray
-) -> np.ndarray:
+def _solve_factored(factors: list[np.ndarray], projected: list[np.ndarray], squared_norms: np.ndarray) -> np.ndarray:
     """
     Minimum-norm least-squares coefficients (in unit-norm column scaling) of problems given by stacked QR blocks.
 
@@ -148,9 +146,7 @@ def fit_residual_means(
     for fold in range(folds_used):
         held_out = folds == fold
         train_blocks = [block for other, block in enumerate(blocks) if other != fold]
-        beta = _solve_factored(
-            [b[0] for b in train_blocks], [b[1] for b in train_blocks], sum(b[2] for b in train_blocks)
-        )
+        beta = _solve_factored([b[0] for b in train_blocks], [b[1] for b in train_blocks], np.sum([b[2] for b in train_blocks], axis=0))
         residuals = targets[:, held_out] - np.einsum("bnp,bp->bn", design[:, held_out], beta)
         held_component = component[held_out]
         # Per-component means of the held-out residuals, recombined with alpha_j (the mixture q_alpha).
@@ -192,9 +188,7 @@ def cv_gradient(
     weighted_scores = (weights[:, None] * score_sums).T  # (d, n)
     targets = weighted_scores * returns[None, :]
     psi = _drop_dependent_column(cv_columns, alpha_groups)
-    design = np.concatenate(
-        [np.broadcast_to(psi, (targets.shape[0], *psi.shape)), weighted_scores[:, :, None]], axis=2
-    )
+    design = np.concatenate([np.broadcast_to(psi, (targets.shape[0], *psi.shape)), weighted_scores[:, :, None]], axis=2)
     return fit_residual_means(targets, design, component, alpha, fit, n_folds)
 
 

@@ -45,9 +45,7 @@ def trajectory_gradient(weights: np.ndarray, score_sums: np.ndarray, returns: np
     return (weights * returns) @ score_sums / n
 
 
-def per_decision_gradient(
-    weights: np.ndarray, cumulative_scores: np.ndarray, discounted_rewards: np.ndarray
-) -> np.ndarray:
+def per_decision_gradient(weights: np.ndarray, cumulative_scores: np.ndarray, discounted_rewards: np.ndarray) -> np.ndarray:
     """
     PD-IS / PD-MIS estimator (eq. 7): ``(1/n) sum_i sum_t w_{i,t} G_{i,t} gamma^t r_{i,t}``.
 

@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{estimator}: theta = {result.info['theta']:.4f}, |theta - K*| = {result.distances[-1]:.4f} ({elapsed:.1f} s)")
     print("\nResult after", args.episodes, "target episodes:")
     for estimator, result, elapsed in results:
-        print(f"  {estimator:>9}: |theta - K*| = {result.distances[-1]:.4f}   ({len(result.episodes) - 1} iterations, {elapsed:.1f} s)")
+        iterations = len(result.episodes) - 1
+        print(f"  {estimator:>9}: |theta - K*| = {result.distances[-1]:.4f}   ({iterations} iterations, {elapsed:.1f} s)")
 
 
 if __name__ == "__main__":

@@ -187,7 +187,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     # -- configuration ------------------------------------------------------------------------------------------
 
-    def _validate_config(self) -> None:  # noqa: C901
+    def _validate_config(self) -> None:
         self.estimator = normalize_estimator(self.estimator)
         if not isinstance(self.optimizer, str) or self.optimizer.lower() not in OPTIMIZERS:
             raise ValueError(f"unknown optimizer {self.optimizer!r}; expected one of {sorted(OPTIMIZERS)}")
@@ -215,6 +215,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
             raise ValueError(f"unknown cv_groups {self.cv_groups!r}; expected one of {CV_GROUPINGS}")
         if self.baseline not in BASELINES:
             raise ValueError(f"unknown baseline {self.baseline!r}; expected one of {BASELINES}")
+        # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
+        make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
         if self.source_models not in SOURCE_MODELS:
             raise ValueError(f"unknown source_models {self.source_models!r}; expected one of {SOURCE_MODELS}")
         if self.source_models == "estimated":
@@ -223,7 +225,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
         policy_kwargs = self.policy_kwargs or {}
         if "optimizer_class" in policy_kwargs and policy_kwargs["optimizer_class"] is not OPTIMIZERS[self.optimizer]:
-            raise ValueError("give the optimizer either as optimizer='sgd'|'adam' or as policy_kwargs['optimizer_class'], not both")
+            raise ValueError(
+                "give the optimizer either as optimizer='sgd'|'adam' or as policy_kwargs['optimizer_class'], not both"
+            )
 
     def _env_attr(self, name: str, default: Any = None) -> Any:
         assert self.env is not None
@@ -291,9 +295,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if unwrap_vec_normalize(self.env) is not None:
             raise ValueError("VecNormalize changes observations over time, which breaks trajectory reuse; use raw envs")
         target = self._target_description()
-        if self._gamma_from_env and target["gamma"] is not None:
-            self.gamma = float(target["gamma"])
-        self._target = target
+        gamma = float(target["gamma"]) if self._gamma_from_env and target["gamma"] is not None else float(self.gamma)
         obs_dim = int(np.prod(self.observation_space.shape))
         action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
         transfer = self.estimator in TRANSFER_ESTIMATORS
@@ -310,12 +312,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
         else:
             estimator = make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
         estimator.setup(target["model"], target["env_id"], target["task"], self.observation_space, self.action_space)  # type: ignore[arg-type]
-        self.target_model_estimator = estimator
-        self.trajectory_buffer = TrajectoryBuffer(
+        buffer = TrajectoryBuffer(
             horizon=target["horizon"],
             obs_dim=obs_dim,
             action_dim=action_dim,
-            gamma=float(self.gamma),
+            gamma=gamma,
             target_key=task_key(target["env_id"], target["task"]),
             target_model=estimator,
             model_resolver=self._resolve_model,
@@ -323,9 +324,14 @@ class MISGPOMDP(OnPolicyAlgorithm):
             cv_groups=self.cv_groups,  # type: ignore[arg-type]
         )
         for dataset in datasets:
-            self.trajectory_buffer.add_dataset(dataset)
-        if datasets and not estimator.fixed and estimator.update(self.trajectory_buffer):
-            self.trajectory_buffer.set_target_model(estimator)
+            buffer.add_dataset(dataset)
+        if datasets and not estimator.fixed and estimator.update(buffer):
+            buffer.set_target_model(estimator)
+        # Commit only now: a refused dataset (load_dataset, set_env) leaves the model's data as it was.
+        self.gamma = gamma
+        self._target = target
+        self.target_model_estimator = estimator
+        self.trajectory_buffer = buffer
 
     def _resolve_model(self, component: Component) -> TransitionModel:
         return make_task_model(component.env_id, component.task)
@@ -469,7 +475,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     # -- rollouts -----------------------------------------------------------------------------------------------
 
-    def collect_rollouts(  # type: ignore[override]  # noqa: C901
+    def collect_rollouts(  # type: ignore[override]
         self, env: VecEnv, callback: BaseCallback, rollout_buffer: Any = None, n_rollout_steps: int = 0
     ) -> bool:
         """
@@ -524,7 +530,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
                     cut = len(episode["rewards"]) >= horizon and not dones[i]
                     if dones[i] or cut:
                         truncated = bool(infos[i].get("TimeLimit.truncated", False)) or cut
-                        episodes.append(self._finish_episode(episode, terminated=bool(dones[i]) and not truncated, truncated=truncated))
+                        terminated = bool(dones[i]) and not truncated
+                        episodes.append(self._finish_episode(episode, terminated=terminated, truncated=truncated))
                         current[i] = self._empty_episode()
                         counted[i] += 1
                         skipping[i] = cut
@@ -671,7 +678,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if total_timesteps is None:
             total_timesteps = self.default_total_timesteps()
         iteration = 0
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         assert self.env is not None
         while self.num_timesteps < total_timesteps:

@@ -1,10 +1,10 @@
 """
-Reproduce every value of ``/work/shared/vectors/lqg_estimators.json`` with the pure estimator functions.
+Reproduce every value of the shared reference file ``vectors/lqg_estimators.json`` with the estimator functions.
 
-The vector file (copied verbatim to ``data/``) fixes one small 1-D LQG dataset (bounds inactive) and the exact
-value of every estimator on it.
-Only the estimator functions and :class:`LinearGaussianFamily` are used here; the transition density is written
-by hand, ``log N(s'; A s + B clip(a, +-8), env_std^2)``, so a mismatch points at the estimators.
+The file (copied verbatim to ``data/``) fixes one small 1-D LQG dataset (bounds inactive) and the exact value of
+every estimator on it (semantics in its "about" field). Only the estimator functions and
+:class:`LinearGaussianFamily` are used here; the transition density is written by hand,
+``log N(s'; A s + B clip(a, +-8), env_std^2)``, so a mismatch points at the estimators.
 """
 
 import json

@@ -417,6 +417,16 @@ def test_closed_form_gradient_matches_the_spec_reference() -> None:
     assert lqg_gradient(-0.1, 1.0, 1.0, 20, 0.99, 100.0 / 3.0, 0.1) == pytest.approx(-1320.3, abs=0.05)
 
 
+def test_closed_form_gradient_matches_the_lqg_env() -> None:
+    gym = pytest.importorskip("gymnasium")
+    envs = pytest.importorskip("envs")
+    if "mistransfer/LQG1D-v0" not in gym.registry:
+        pytest.skip(f"the envs package found ({envs.__name__}) did not register mistransfer/LQG1D-v0")
+    env = gym.make("mistransfer/LQG1D-v0", initial_state_bound=S0_BOUND).unwrapped
+    expected = lqg_gradient(THETA, *TARGET, HORIZON, GAMMA, S0_BOUND**2 / 3.0, SIGMA_PI**2)
+    assert env.return_gradient(THETA, SIGMA_PI, horizon=HORIZON, gamma=GAMMA) == pytest.approx(expected, rel=1e-10)
+
+
 def _log_density(s: np.ndarray, a: np.ndarray, s_next: np.ndarray, theta: float, A: float, B: float) -> np.ndarray:
     policy = -0.5 * ((a - theta * s) / SIGMA_PI) ** 2 - math.log(SIGMA_PI)
     model = -0.5 * ((s_next - A * s - B * a) / NOISE) ** 2 - math.log(NOISE)

@@ -9,7 +9,7 @@ differ from the current one) and a fresh target batch at the current gain, build
 import numpy as np
 import pytest
 
-from tests.mis_gpomdp.unbiased_setup import Problem
+from mis_gpomdp.unbiased_setup import Problem
 
 N_REPS = 400
 TRANSFER = ["IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV"]
@@ -32,7 +32,9 @@ def z_score(values: np.ndarray, exact: float) -> float:
 @pytest.mark.parametrize("estimator", TRANSFER)
 def test_transfer_estimators_are_unbiased(problem: Problem, transfer_gradients: dict[str, np.ndarray], estimator: str) -> None:
     z = z_score(transfer_gradients[estimator], problem.exact_gradient)
-    assert abs(z) < 4.0, f"{estimator}: mean {transfer_gradients[estimator].mean():.3f} vs exact {problem.exact_gradient:.3f} (z={z:.2f})"
+    assert abs(z) < 4.0, (
+        f"{estimator}: mean {transfer_gradients[estimator].mean():.3f} vs exact {problem.exact_gradient:.3f} (z={z:.2f})"
+    )
 
 
 def test_per_component_control_variates_are_unbiased(problem: Problem) -> None:

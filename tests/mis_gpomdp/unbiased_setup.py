@@ -39,9 +39,13 @@ class Problem:
         self.target_env = make_env(TARGET)
         self.source_envs = [make_env(task) for task in SOURCE_TASKS]
         self.family = linear_gaussian_family({}, 1, 1)
-        self.model = MISGPOMDP("LinearPolicy", self.target_env, estimator="PDCV", policy_kwargs={"theta_init": [THETA]}, seed=0)
+        self.model = MISGPOMDP(
+            "LinearPolicy", self.target_env, estimator="PDCV", policy_kwargs={"theta_init": [THETA]}, seed=0
+        )
         unwrapped = self.target_env.unwrapped
-        self.exact_gradient = float(unwrapped.return_gradient(THETA, float(np.exp(PAPER_LOG_STD)), horizon=HORIZON, gamma=GAMMA))
+        self.exact_gradient = float(
+            unwrapped.return_gradient(THETA, float(np.exp(PAPER_LOG_STD)), horizon=HORIZON, gamma=GAMMA)
+        )
         self.models = {task_key(ENV_ID, env.unwrapped.task): env.unwrapped.transition_model for env in self.source_envs}
         self.target_key = task_key(ENV_ID, unwrapped.task)
 
@@ -97,8 +101,15 @@ class Problem:
     def buffer(self, dataset: TrajectoryDataset, cv_groups: str = "task") -> TrajectoryBuffer:
         u = self.target_env.unwrapped
         buffer = TrajectoryBuffer(
-            HORIZON, 1, 1, GAMMA, self.target_key, u.transition_model,
-            model_resolver=lambda c: self.models[c.task_key], target_reward_fn=u.reward_fn, cv_groups=cv_groups,  # type: ignore[arg-type]
+            HORIZON,
+            1,
+            1,
+            GAMMA,
+            self.target_key,
+            u.transition_model,
+            model_resolver=lambda c: self.models[c.task_key],
+            target_reward_fn=u.reward_fn,
+            cv_groups=cv_groups,  # type: ignore[arg-type]
         )
         buffer.add_dataset(dataset)
         return buffer
@@ -126,8 +137,15 @@ class Problem:
         for _ in range(n_reps):
             part = self._episodes(self.target_env, THETA, batch, rng)
             data = TrajectoryDataset(
-                part["obs"], part["act"], part["rew"], part["nxt"], np.full(batch, HORIZON), np.zeros(batch, dtype=bool),
-                np.ones(batch, dtype=bool), np.zeros(batch, dtype=np.int64), [self._component(self.target_env, THETA, "target")],
+                part["obs"],
+                part["act"],
+                part["rew"],
+                part["nxt"],
+                np.full(batch, HORIZON),
+                np.zeros(batch, dtype=bool),
+                np.ones(batch, dtype=bool),
+                np.zeros(batch, dtype=np.int64),
+                [self._component(self.target_env, THETA, "target")],
             )
             self.model.trajectory_buffer = self.buffer(data)
             values.append(float(self.model.estimate_gradient()[0]))

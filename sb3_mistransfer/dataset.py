@@ -318,7 +318,7 @@ class TrajectoryDataset:
         )
 
     def copy(self) -> "TrajectoryDataset":
-        return TrajectoryDataset(*(getattr(self, key) for key in _ARRAY_KEYS), self.components)
+        return TrajectoryDataset(**{key: getattr(self, key) for key in _ARRAY_KEYS}, components=self.components)
 
     def merge(self, *others: "TrajectoryDataset") -> "TrajectoryDataset":
         """
@@ -357,9 +357,9 @@ class TrajectoryDataset:
         rows = np.concatenate([self.rows(j) for j in indices]) if indices else np.empty(0, dtype=np.int64)
         remap = {j: k for k, j in enumerate(indices)}
         return TrajectoryDataset(
-            *(getattr(self, key)[rows] for key in _ARRAY_KEYS[:-1]),
-            np.array([remap[int(j)] for j in self.component[rows]], dtype=np.int64),
-            [self.components[j] for j in indices],
+            **{key: getattr(self, key)[rows] for key in _ARRAY_KEYS[:-1]},
+            component=np.array([remap[int(j)] for j in self.component[rows]], dtype=np.int64),
+            components=[self.components[j] for j in indices],
         )
 
     # -- persistence --------------------------------------------------------------------------------------------
@@ -385,7 +385,11 @@ class TrajectoryDataset:
         handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(handle, "wb") as stream:
-                np.savez_compressed(stream, **arrays)  # type: ignore[arg-type]
+                np.savez_compressed(stream, **arrays)
+            # mkstemp creates the file 0600; give it the permissions a plain open() would (umask applied).
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(temporary, 0o666 & ~umask)
             os.replace(temporary, path)
         except BaseException:
             Path(temporary).unlink(missing_ok=True)
@@ -429,7 +433,7 @@ class TrajectoryDataset:
         if not isinstance(metadata.get("components"), list) or not all(isinstance(c, dict) for c in metadata["components"]):
             raise ValueError(f"{path}: corrupt metadata: 'components' must be a list of component records")
         components = [Component.from_json(c) for c in metadata["components"]]
-        return cls(*(contents[key] for key in _ARRAY_KEYS), components)
+        return cls(**{key: contents[key] for key in _ARRAY_KEYS}, components=components)
 
     # -- construction from episodes -----------------------------------------------------------------------------
 

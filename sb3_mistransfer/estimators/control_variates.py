@@ -146,7 +146,8 @@ def fit_residual_means(
     for fold in range(folds_used):
         held_out = folds == fold
         train_blocks = [block for other, block in enumerate(blocks) if other != fold]
-        beta = _solve_factored([b[0] for b in train_blocks], [b[1] for b in train_blocks], np.sum([b[2] for b in train_blocks], axis=0))
+        squared_norms = np.sum([b[2] for b in train_blocks], axis=0)
+        beta = _solve_factored([b[0] for b in train_blocks], [b[1] for b in train_blocks], squared_norms)
         residuals = targets[:, held_out] - np.einsum("bnp,bp->bn", design[:, held_out], beta)
         held_component = component[held_out]
         # Per-component means of the held-out residuals, recombined with alpha_j (the mixture q_alpha).

@@ -142,7 +142,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             if env is not None:
                 raise ValueError(f"unknown policy {policy!r}; expected one of {sorted(self.policy_aliases)} or a policy class")
             # The user's call form MISGPOMDP(env, sources=...): the first argument is the env.
-            policy, env = "LinearPolicy", policy  # type: ignore[assignment]
+            policy, env = "LinearPolicy", policy
         if env is None and _init_setup_model:
             raise ValueError("MISGPOMDP needs an environment: MISGPOMDP('LinearPolicy', env, ...) or MISGPOMDP(env, ...)")
         super().__init__(
@@ -202,7 +202,13 @@ class MISGPOMDP(OnPolicyAlgorithm):
             )
         for name in ("n_min", "batch_episodes", "cv_folds"):
             value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float, np.integer, np.floating))
+                or not np.isfinite(value)
+                or value != int(value)
+                or value < 1
+            ):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
             setattr(self, name, int(value))
         ess_min = self.ess_min
@@ -292,11 +298,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
         """(Re)build the buffer and the target-model estimator for the current env and add ``datasets``."""
+        assert self.env is not None
         if unwrap_vec_normalize(self.env) is not None:
             raise ValueError("VecNormalize changes observations over time, which breaks trajectory reuse; use raw envs")
         target = self._target_description()
         gamma = float(target["gamma"]) if self._gamma_from_env and target["gamma"] is not None else float(self.gamma)
-        obs_dim = int(np.prod(self.observation_space.shape))
+        obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
         action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
         transfer = self.estimator in TRANSFER_ESTIMATORS
         estimator: ModelEstimator
@@ -324,6 +331,14 @@ class MISGPOMDP(OnPolicyAlgorithm):
             cv_groups=self.cv_groups,  # type: ignore[arg-type]
         )
         for dataset in datasets:
+            other_envs = sorted({c.env_id for c in dataset.components} - {target["env_id"]})
+            if other_envs:
+                # Legitimate (e.g. LQR-v0 data for LQG1D-v0) when spaces and rewards agree, but worth a word.
+                warnings.warn(
+                    f"sources come from {other_envs}, not the target {target['env_id']}: their densities use their own "
+                    "models and their rewards are re-scored with the target's reward_fn",
+                    stacklevel=3,
+                )
             buffer.add_dataset(dataset)
         if datasets and not estimator.fixed and estimator.update(buffer):
             buffer.set_target_model(estimator)
@@ -446,11 +461,26 @@ class MISGPOMDP(OnPolicyAlgorithm):
         alpha = buffer.component_sizes / len(buffer)
         if name == "CV":
             return cv_gradient(
-                weights[:, -1], scores[:, -1], discounted.sum(axis=1), psi[:, -1], alpha_groups, buffer.component, alpha,
-                self.cv_fit, self.cv_folds,  # type: ignore[arg-type]
+                weights[:, -1],
+                scores[:, -1],
+                discounted.sum(axis=1),
+                psi[:, -1],
+                alpha_groups,
+                buffer.component,
+                alpha,
+                self.cv_fit,  # type: ignore[arg-type]
+                self.cv_folds,
             )
         return pdcv_gradient(
-            weights, scores, discounted, psi, alpha_groups, buffer.component, alpha, self.cv_fit, self.cv_folds  # type: ignore[arg-type]
+            weights,
+            scores,
+            discounted,
+            psi,
+            alpha_groups,
+            buffer.component,
+            alpha,
+            self.cv_fit,  # type: ignore[arg-type]
+            self.cv_folds,
         )
 
     def effective_sample_size(self) -> float:
@@ -475,7 +505,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     # -- rollouts -----------------------------------------------------------------------------------------------
 
-    def collect_rollouts(  # type: ignore[override]
+    def collect_rollouts(
         self, env: VecEnv, callback: BaseCallback, rollout_buffer: Any = None, n_rollout_steps: int = 0
     ) -> bool:
         """
@@ -510,7 +540,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         while (counted < quotas).any():
             actions = family.sample(theta, obs, self._action_rng)
             clipped_actions = np.clip(actions, low, high)
-            new_obs, rewards, dones, infos = env.step(clipped_actions.reshape((n_envs, *action_shape)))
+            new_obs, rewards, dones, infos = env.step(clipped_actions.reshape((n_envs, *action_shape)))  # type: ignore[misc]
             self.num_timesteps += n_envs
             self._mid_episode = ~np.asarray(dones, dtype=bool)
             callback.update_locals(locals())
@@ -650,7 +680,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self._mid_episode = np.zeros(self.n_envs, dtype=bool)
         return result
 
-    def learn(  # type: ignore[override]
+    def learn(
         self: SelfMISGPOMDP,
         total_timesteps: int | None = None,
         callback: MaybeCallback = None,

@@ -97,7 +97,7 @@ class LinearPolicy(BasePolicy):
         else:
             # A buffer, so that the std stays fixed after save/load (a frozen Parameter would not).
             self.register_buffer("log_std", log_std_tensor)
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         # Exactly the constructor's arguments, so that ``LinearPolicy.load`` can rebuild the policy.

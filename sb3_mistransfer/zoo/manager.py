@@ -151,6 +151,8 @@ class MisTransferExperimentManager(ExperimentManager):
     def _prepare_mistransfer_kwargs(self, hyperparams: dict[str, Any]) -> None:
         """Check the algorithm-specific keys and replace ``sources`` by a dataset (or ``None``)."""
         hyperparams.setdefault("policy", "LinearPolicy")
+        if self.normalize:
+            raise ValueError("normalize: MISGPOMDP reuses stored raw trajectories, which VecNormalize would invalidate")
         policy_kwargs = hyperparams.get("policy_kwargs")
         if policy_kwargs is not None and not isinstance(policy_kwargs, dict):
             raise ValueError(f"policy_kwargs: expected a mapping or a 'dict(...)' string, got {policy_kwargs!r}")

@@ -374,6 +374,8 @@ def plan_inline(
     for key in spec:
         if key not in SPEC_KEYS:
             raise SourcesSpecError(_unknown_key_message(key, where))
+    # null means "not given" (handy for -params sources.n_tasks:None), except for seed where it means the run's seed
+    spec = {key: value for key, value in spec.items() if value is not None or key == "seed"}
     source_env = spec.get("env_id", env_id)
     if not isinstance(source_env, str) or source_env not in gym.registry:
         close = difflib.get_close_matches(str(source_env), list(gym.registry), n=1)

@@ -29,7 +29,7 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
-from sb3_mistransfer import LinearPolicy, MISGPOMDP, TrajectoryDataset, collect_dataset
+from sb3_mistransfer import MISGPOMDP, LinearPolicy, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.mis_gpomdp import mis_gpomdp as mis_gpomdp_module
 
 LQG = "mistransfer/LQG1D-v0"
@@ -143,30 +143,35 @@ class Recorder(BaseCallback):
 
 class EpisodeTracker(BaseCallback):
     """
-    Follows every sub-env's episodes during a rollout and checks, at its end, that the new component holds exactly
-    the first ``quota_i = (n_0 + i) // n_envs`` episodes of every sub-env ``i``, each whole.
+    Follows every sub-env's episodes during a rollout (starting state, unclipped actions, length, termination) and
+    checks, at its end, that the new component holds exactly the first ``q_i`` episodes of every sub-env ``i``,
+    each whole, with balanced quotas (``max q_i - min q_i <= 1``, ``sum q_i = n_0``).
     """
 
     def __init__(self, horizon: int) -> None:
         super().__init__()
         self.horizon = horizon
         self.batches: list[int] = []
+        self.quotas: list[list[int]] = []
 
     def _on_rollout_start(self) -> None:
         n_envs = self.model.n_envs
         start = np.asarray(self.model._last_obs, dtype=np.float64).reshape(n_envs, -1)
         self.starts = [start[i].copy() for i in range(n_envs)]
-        self.lengths = [0] * n_envs
-        self.finished: list[list[tuple[tuple[float, ...], int, bool]]] = [[] for _ in range(n_envs)]
+        self.actions: list[list[np.ndarray]] = [[] for _ in range(n_envs)]
+        self.finished: list[list[tuple[Any, ...]]] = [[] for _ in range(n_envs)]
 
     def _on_step(self) -> bool:
-        new_obs = np.asarray(self.locals["new_obs"], dtype=np.float64).reshape(self.model.n_envs, -1)
+        n_envs = self.model.n_envs
+        new_obs = np.asarray(self.locals["new_obs"], dtype=np.float64).reshape(n_envs, -1)
+        actions = np.asarray(self.locals["actions"], dtype=np.float64).reshape(n_envs, -1)  # as sampled (unclipped)
         for i, done in enumerate(self.locals["dones"]):
-            self.lengths[i] += 1
+            self.actions[i].append(actions[i].copy())
             if done:
                 terminated = not self.locals["infos"][i].get("TimeLimit.truncated", False)
-                self.finished[i].append((tuple(self.starts[i].tolist()), self.lengths[i], terminated))
-                self.starts[i], self.lengths[i] = new_obs[i].copy(), 0
+                episode = (tuple(self.starts[i].tolist()), len(self.actions[i]), terminated)
+                self.finished[i].append((*episode, np.concatenate(self.actions[i]).tolist()))
+                self.starts[i], self.actions[i] = new_obs[i].copy(), []
         return True
 
     def _on_rollout_end(self) -> None:
@@ -176,22 +181,33 @@ class EpisodeTracker(BaseCallback):
         rows = data.rows(data.n_components - 1)
         assert data.components[-1].origin == "target"
         assert rows.shape[0] == n_0, "the new component must hold exactly n_0 episodes"
-        quotas = [(n_0 + i) // n_envs for i in range(n_envs)]
-        assert sum(quotas) == n_0
+        origin = {}  # episode -> (sub-env, index of the episode in that sub-env)
         for i in range(n_envs):
-            assert len(self.finished[i]) >= quotas[i], f"sub-env {i} did not finish its quota"
-        expected = sorted(episode for i in range(n_envs) for episode in self.finished[i][: quotas[i]])
-        stored = sorted(
-            (tuple(data.observations[r, 0].tolist()), int(data.lengths[r]), bool(data.terminated[r])) for r in rows
-        )
-        assert stored == expected, "the batch must be the first quota_i episodes of every sub-env"
+            for k, (start, length, terminated, actions) in enumerate(self.finished[i]):
+                origin[(start, length, terminated, tuple(actions))] = (i, k)
+        taken: list[list[int]] = [[] for _ in range(n_envs)]
         for r in rows:
             length = int(data.lengths[r])
+            key = (
+                tuple(data.observations[r, 0].tolist()),
+                length,
+                bool(data.terminated[r]),
+                tuple(data.actions[r, :length].reshape(-1).tolist()),
+            )
+            assert key in origin, "a stored trajectory is not a whole episode of a sub-env (or its actions were clipped)"
+            i, k = origin.pop(key)
+            taken[i].append(k)
             assert data.terminated[r] or length == self.horizon, "an episode must end terminated or at the horizon"
             assert data.terminated[r] != data.truncated[r]
             # consecutive steps chain: s_{t+1} is the next observation of step t
             np.testing.assert_array_equal(data.observations[r, 1:length], data.next_observations[r, : length - 1])
+        quotas = [len(t) for t in taken]
+        for i in range(n_envs):
+            assert sorted(taken[i]) == list(range(quotas[i])), f"sub-env {i}: not its first {quotas[i]} episodes"
+        assert sum(quotas) == n_0
+        assert max(quotas) - min(quotas) <= 1, f"unbalanced per-env quotas {quotas}"
         self.batches.append(n_0)
+        self.quotas.append(quotas)
 
 
 # -- call forms ---------------------------------------------------------------------------------------------------
@@ -294,6 +310,8 @@ def test_stop_training_on_max_episodes() -> None:
     assert stop.n_episodes == 12
     assert model.num_timesteps == 12 * LQG_T
     assert model._n_updates == 2  # the third batch (episodes 11-15) was interrupted and discarded
+    assert len(model.trajectory_buffer) == 5
+    assert model.dataset_size() == 10
     assert recorder.rollout_starts == 3
     assert recorder.rollout_ends == 2
     assert recorder.training_ends == 1
@@ -335,15 +353,29 @@ def test_callback_stopping_on_first_call_discards_the_batch(lqg_sources: Traject
 
 
 def test_callback_stopping_mid_batch_then_resuming_starts_fresh_episodes(lqg_sources: TrajectoryDataset) -> None:
-    model = lqg_model(lqg_sources)
-    model.learn(1_000, callback=Recorder(stop_after_calls=7))  # stops 7 steps into the first episode
+    model = lqg_model(lqg_sources, adaptive_batch=False, batch_episodes=5)
+    model.learn(1_000, callback=Recorder(stop_after_calls=2 * LQG_T + 7))  # 2 whole episodes, then 7 steps
     assert model._n_updates == 0
+    assert model.num_timesteps == 2 * LQG_T + 7
+    assert model.trajectory_buffer.n_components == lqg_sources.n_components  # the 2 finished episodes are dropped too
+    assert len(model.trajectory_buffer) == lqg_sources.n_trajectories
     tracker = EpisodeTracker(LQG_T)
     model.learn(1, callback=tracker, reset_num_timesteps=False)
     assert tracker.batches == [model.batch_size_episodes]
     assert np.all(model.trajectory_buffer.lengths[lqg_sources.n_trajectories :] == LQG_T)
 
 
+def test_stored_actions_are_the_unclipped_samples() -> None:
+    # theta = -2 on states up to 10 asks for actions up to 20, beyond the action bound 8.
+    model = MISGPOMDP(LQG, estimator="PD-MIS", policy_kwargs={"theta_init": [-2.0]}, n_min=4, ess_min=4, seed=0)
+    tracker = EpisodeTracker(LQG_T)
+    run_iterations(model, 1, callback=tracker)
+    actions = model.trajectory_buffer.actions[model.trajectory_buffer.mask]
+    assert np.abs(actions).max() > 8.0
+    assert tracker.batches == [4]
+
+
+@pytest.mark.filterwarnings("ignore:rich is experimental")
 def test_progress_bar() -> None:
     pytest.importorskip("tqdm")
     pytest.importorskip("rich")
@@ -506,6 +538,7 @@ def test_set_env_same_task_keeps_the_data(lqg_sources: TrajectoryDataset) -> Non
     before = buffer.to_dataset()
     gradient = model.estimate_gradient()
     model.set_env(gym.make(LQG))
+    assert model.trajectory_buffer is buffer  # kept as it is: nothing is recomputed
     assert model.trajectory_buffer.target_key == buffer.target_key
     assert len(model.trajectory_buffer) == before.n_trajectories
     assert model.trajectory_buffer.n_target_components == 2
@@ -652,7 +685,9 @@ def test_sources_are_ignored_with_a_warning_by_gpomdp(lqg_sources: TrajectoryDat
     assert len(model.trajectory_buffer) == 0
 
 
-@pytest.mark.parametrize(("name", "canonical"), [("pdcv", "PDCV"), ("pd_mis", "PD-MIS"), ("Pd-Is", "PD-IS"), ("gpomdp", "GPOMDP")])
+@pytest.mark.parametrize(
+    ("name", "canonical"), [("pdcv", "PDCV"), ("pd_mis", "PD-MIS"), ("Pd-Is", "PD-IS"), ("gpomdp", "GPOMDP")]
+)
 def test_estimator_names_are_case_insensitive(name: str, canonical: str) -> None:
     assert MISGPOMDP(LQG, estimator=name).estimator == canonical
 

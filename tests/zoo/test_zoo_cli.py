@@ -88,6 +88,10 @@ def zoo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         )
         for name, (overrides, _) in BROKEN_SOURCES.items()
     }
+    broken["normalize"] = (
+        "sb3_mistransfer.train",
+        _train_args("gpomdp", LQG, 100, ["--eval-freq", "-1", "-params", "normalize:True"], folder="logs_normalize"),
+    )
     cli = {"mis_gpomdp-lqg": trainings.pop("mis_gpomdp-lqg"), "broken-unknown-key": broken.pop("broken-unknown-key")}
     runs = run_all(cli, {**trainings, **broken}, work, cache)
     first_lqg = run_folder(work / "logs", "mis_gpomdp", LQG) / "mistransfer-LQG1D-v0.zip"
@@ -230,6 +234,13 @@ def test_broken_sources_fail_before_training(zoo: dict[str, Any], name: str) -> 
     assert BROKEN_SOURCES[name][1] in run.stderr
     assert "Traceback" not in run.stderr
     assert not (zoo["work"] / "logs_broken").exists()  # nothing was created, let alone trained
+
+
+def test_normalize_is_rejected_before_training(zoo: dict[str, Any]) -> None:
+    run = zoo["runs"]["normalize"]
+    assert run.returncode != 0
+    assert "normalize: MISGPOMDP reuses stored raw trajectories" in run.stderr
+    assert not (zoo["work"] / "logs_normalize").exists()
 
 
 def test_core_does_not_import_rl_zoo3() -> None:

@@ -193,6 +193,15 @@ def test_null_seed_is_the_run_seed() -> None:
         plan_inline(small_spec(seed=None), LQG)
 
 
+def test_null_means_not_given() -> None:
+    # what -params sources.sampler:None sources.n_tasks:None sources.tasks:"[...]" produces
+    plan = plan_inline(small_spec(sampler=None, n_tasks=None, tasks=[{"A": 0.9}], policy_kwargs=None, cache_dir=None), LQG)
+    assert (
+        plan.tasks == [{"A": 0.9}]
+        and plan.key == plan_inline(small_spec(sampler=_DROP, n_tasks=_DROP, tasks=[{"A": 0.9}]), LQG).key
+    )
+
+
 def test_behaviour_kwargs_default_to_the_algorithm_density() -> None:
     policy_kwargs = {"features": "polynomial", "degree": 3, "scale": 20.0, "bias": True, "theta_init": [0.0] * 4}
     spec = {"tasks": [{}], "policy_params": [[0.1, 1.0, -1.0, 0.5]], "episodes_per_pair": 1}

@@ -109,6 +109,8 @@ class TrajectoryBuffer:
         self._allocate(max(1, int(initial_capacity)), 4)
         self._discounts = self.gamma ** np.arange(self.horizon)
         self._policy_cache: dict[str, Any] = {}
+        # Policy-independent queries (mixture denominator, control variates), valid until the data or models change.
+        self._data_cache: dict[str, Any] = {}
 
     # -- storage ------------------------------------------------------------------------------------------------
 
@@ -351,13 +353,11 @@ class TrajectoryBuffer:
         self.n = stop
         # Policy part of the new rows under every earlier component, and of all rows under the new one.
         self._accumulate_many(rows, self.components[:-1], obs, act, mask)
-        if start:
-            old = slice(0, start)
-            old_prefix = self._policy_prefix(
-                family, meta.policy_params, arrays["observations"][old], arrays["actions"][old], arrays["mask"][old]
-            )
-            self._accumulate(old, state, old_prefix)
-        self._accumulate(rows, state, own_policy)
+        everything = slice(0, stop)
+        self._accumulate_many(
+            everything, [state], arrays["observations"][everything], arrays["actions"][everything], arrays["mask"][everything]
+        )
+        self._data_cache.clear()
         return len(self.components) - 1
 
     def _assign_group(self, task_index: int, is_target: bool, n_new: int) -> int:
@@ -398,21 +398,13 @@ class TrajectoryBuffer:
         self.group_tasks.append(task_index)
         return len(self.group_sizes) - 1
 
-    def _accumulate(self, rows: slice, comp: _ComponentState, policy_prefix: np.ndarray) -> None:
-        arrays = self._arrays
-        log_weighted = np.log(comp.size) + policy_prefix
-        gp = arrays["group_policy"]
-        gp[rows, :, comp.group] = np.logaddexp(gp[rows, :, comp.group], log_weighted)
-        if self.tasks[comp.task_index].is_target:
-            arrays["target_policy_mixture"][rows] = np.logaddexp(arrays["target_policy_mixture"][rows], log_weighted)
-        else:
-            full = log_weighted + arrays["model_prefix"][rows, :, comp.task_index]
-            arrays["source_mixture"][rows] = np.logaddexp(arrays["source_mixture"][rows], full)
-
     def _accumulate_many(
         self, rows: slice, comps: list[_ComponentState], obs: np.ndarray, act: np.ndarray, mask: np.ndarray
     ) -> None:
-        """:meth:`_accumulate` of the same rows under many components, vectorised over components sharing a density."""
+        """
+        Add the policy part of ``rows`` under ``comps`` to the group, target and source mixtures (vectorised over
+        components sharing a density).
+        """
         by_family: dict[str, list[_ComponentState]] = {}
         for comp in comps:
             signature = repr((comp.family.feature_map.config(), comp.family.log_std.tobytes(), comp.family.action_dim))
@@ -487,6 +479,7 @@ class TrajectoryBuffer:
         :param model: new target log-density provider
         """
         self.tasks[0].model = model
+        self._data_cache.clear()
         if self.n:
             arrays = self._arrays
             arrays["model_prefix"][: self.n, :, 0] = self._prefix(
@@ -529,9 +522,13 @@ class TrajectoryBuffer:
         return cache
 
     def log_mixture(self) -> np.ndarray:
-        """``(N, T)`` ``log sum_j n_j q_j`` of every prefix (unnormalised balance-heuristic denominator)."""
-        target_model = self._view("model_prefix")[:, :, 0]
-        return np.logaddexp(self._view("source_mixture"), self._view("target_policy_mixture") + target_model)
+        """``(N, T)`` ``log sum_j n_j q_j`` of every prefix (unnormalised balance-heuristic denominator; read-only)."""
+        if "mixture" not in self._data_cache:
+            target_model = self._view("model_prefix")[:, :, 0]
+            mixture = np.logaddexp(self._view("source_mixture"), self._view("target_policy_mixture") + target_model)
+            mixture.flags.writeable = False
+            self._data_cache["mixture"] = mixture
+        return self._data_cache["mixture"]
 
     def log_target(self, family: LinearGaussianFamily, params: np.ndarray) -> np.ndarray:
         """``(N, T)`` prefix log-density under the target policy ``params`` and the target model."""
@@ -559,8 +556,14 @@ class TrajectoryBuffer:
         """
         Mixture control variates of the non-empty groups.
 
-        :return: ``psi`` ``(N, T, K)`` and the group proportions ``(K,)``
+        :return: ``psi`` ``(N, T, K)`` (read-only) and the group proportions ``(K,)``
         """
+        if "control_variates" not in self._data_cache:
+            self._data_cache["control_variates"] = self._compute_control_variates()
+        psi, alpha = self._data_cache["control_variates"]
+        return psi, alpha.copy()
+
+    def _compute_control_variates(self) -> tuple[np.ndarray, np.ndarray]:
         sizes = np.array(self.group_sizes, dtype=np.float64)
         active = np.flatnonzero(sizes > 0)
         if self.n == 0 or self.cv_groups == "none":
@@ -569,6 +572,7 @@ class TrajectoryBuffer:
         tasks = np.array(self.group_tasks, dtype=np.int64)[active]
         log_groups = self._view("group_policy")[:, :, active] + model[:, :, tasks]
         psi = mixture_control_variates(log_groups, sizes[active], self.log_mixture(), self.n)
+        psi.flags.writeable = False
         return psi, sizes[active] / self.n
 
     # -- export -------------------------------------------------------------------------------------------------

@@ -12,7 +12,6 @@ file is written to a temporary name and renamed, so a failing save never leaves 
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.linear_gaussian import density_family
 
 FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
@@ -381,19 +381,7 @@ class TrajectoryDataset:
         }
         arrays = {key: getattr(self, key) for key in _ARRAY_KEYS}
         arrays["metadata"] = np.array(json.dumps(metadata))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(handle, "wb") as stream:
-                np.savez_compressed(stream, **arrays)
-            # mkstemp creates the file 0600; give it the permissions a plain open() would (umask applied).
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(temporary, 0o666 & ~umask)
-            os.replace(temporary, path)
-        except BaseException:
-            Path(temporary).unlink(missing_ok=True)
-            raise
+        atomic_write(path, lambda stream: np.savez_compressed(stream, **arrays))
         return path
 
     @classmethod

@@ -255,10 +255,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
         horizon = int(horizon)
         if limit is not None and horizon > limit:
             raise ValueError(f"horizon {horizon} exceeds the env's time limit {limit}")
-        task = self._env_attr("task", {}) or {}
+        task = dict(self._env_attr("task", {}) or {})
         return {
             "env_id": env_id,
-            "task": dict(task),
+            "task": task,
+            "key": task_key(env_id, task),
             "horizon": horizon,
             "model": self._env_attr("transition_model"),
             "reward_fn": self._env_attr("reward_fn"),
@@ -303,8 +304,6 @@ class MISGPOMDP(OnPolicyAlgorithm):
             raise ValueError("VecNormalize changes observations over time, which breaks trajectory reuse; use raw envs")
         target = self._target_description()
         gamma = float(target["gamma"]) if self._gamma_from_env and target["gamma"] is not None else float(self.gamma)
-        obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
-        action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
         transfer = self.estimator in TRANSFER_ESTIMATORS
         estimator: ModelEstimator
         if not transfer:
@@ -312,24 +311,14 @@ class MISGPOMDP(OnPolicyAlgorithm):
         elif (
             self.model_estimator == "ideal"
             and target["model"] is None
-            and all(c.task_key == task_key(target["env_id"], target["task"]) for d in datasets for c in d.components)
+            and all(c.task_key == target["key"] for d in datasets for c in d.components)
         ):
             # Sample reuse only: every component shares the target dynamics, so the model cancels exactly.
             estimator = CancellingModelEstimator()
         else:
             estimator = make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
         estimator.setup(target["model"], target["env_id"], target["task"], self.observation_space, self.action_space)  # type: ignore[arg-type]
-        buffer = TrajectoryBuffer(
-            horizon=target["horizon"],
-            obs_dim=obs_dim,
-            action_dim=action_dim,
-            gamma=gamma,
-            target_key=task_key(target["env_id"], target["task"]),
-            target_model=estimator,
-            model_resolver=self._resolve_model,
-            target_reward_fn=target["reward_fn"],
-            cv_groups=self.cv_groups,  # type: ignore[arg-type]
-        )
+        buffer = self._new_buffer(target, estimator, gamma)
         for dataset in datasets:
             other_envs = sorted({c.env_id for c in dataset.components} - {target["env_id"]})
             if other_envs:
@@ -347,6 +336,20 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._target = target
         self.target_model_estimator = estimator
         self.trajectory_buffer = buffer
+
+    def _new_buffer(self, target: dict[str, Any], estimator: ModelEstimator, gamma: float) -> TrajectoryBuffer:
+        """An empty buffer for the target described by ``target`` (see :meth:`_target_description`)."""
+        return TrajectoryBuffer(
+            horizon=target["horizon"],
+            obs_dim=int(np.prod(self.observation_space.shape)),  # type: ignore[arg-type]
+            action_dim=int(np.prod(self.action_space.shape)),  # type: ignore[arg-type]
+            gamma=gamma,
+            target_key=target["key"],
+            target_model=estimator,
+            model_resolver=self._resolve_model,
+            target_reward_fn=target["reward_fn"],
+            cv_groups=self.cv_groups,  # type: ignore[arg-type]
+        )
 
     def _resolve_model(self, component: Component) -> TransitionModel:
         return make_task_model(component.env_id, component.task)
@@ -369,8 +372,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self._build_buffer([])
             return
         target = self._target_description()
-        new_key = task_key(target["env_id"], target["task"])
-        if new_key != self.trajectory_buffer.target_key or self.trajectory_buffer.horizon != target["horizon"]:
+        if target["key"] != self.trajectory_buffer.target_key or self.trajectory_buffer.horizon != target["horizon"]:
             self._build_buffer([self.dataset()] if self.dataset_size() else [])
 
     # -- data ---------------------------------------------------------------------------------------------------
@@ -441,8 +443,18 @@ class MISGPOMDP(OnPolicyAlgorithm):
             return weights_from_log(buffer.log_mis_weights(family, theta))
         return np.ones((len(buffer), buffer.horizon))
 
+    def _ess(self, weights: np.ndarray) -> float:
+        """ESS of per-decision weights ``(N, T)``: minimum over t for per-decision estimators, else trajectory ESS."""
+        if self.estimator in PER_DECISION_ESTIMATORS:
+            return per_decision_effective_sample_size(weights)
+        return effective_sample_size(weights[:, -1])
+
     def estimate_gradient(self) -> np.ndarray:
         """:return: the chosen estimator's gradient of the expected return at the current policy, on the stored data."""
+        return self._gradient(self._weights())
+
+    def _gradient(self, weights: np.ndarray) -> np.ndarray:
+        """The estimator's gradient given the weights of :meth:`_weights` at the current policy."""
         buffer = self._require_data()
         family, theta = self.policy.density_family(), self.policy.get_params()
         scores = buffer.cumulative_scores(family, theta)
@@ -452,7 +464,6 @@ class MISGPOMDP(OnPolicyAlgorithm):
             return gpomdp_gradient(scores * buffer.mask[:, :, None], discounted, self.baseline)  # type: ignore[arg-type]
         if name == "REINFORCE":
             return reinforce_gradient(scores[:, -1], discounted.sum(axis=1), self.baseline)  # type: ignore[arg-type]
-        weights = self._weights()
         if name in ("IS", "MIS"):
             return trajectory_gradient(weights[:, -1], scores[:, -1], discounted.sum(axis=1))
         if name in ("PD-IS", "PD-MIS"):
@@ -487,10 +498,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         """:return: ESS of the estimator's weights on the stored data (minimum over t for per-decision estimators)."""
         if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
             return 0.0
-        weights = self._weights()
-        if self.estimator in PER_DECISION_ESTIMATORS:
-            return per_decision_effective_sample_size(weights)
-        return effective_sample_size(weights[:, -1])
+        return self._ess(self._weights())
 
     def next_batch_size(self) -> int:
         """:return: the number of episodes the next iteration collects (Prop. A.2 on the current data, or fixed)."""
@@ -616,11 +624,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
                 self.trajectory_buffer.set_target_model(estimator)
         else:
             # GPOMDP / REINFORCE use the last batch only: a fresh one-component buffer, the history kept for export.
+            assert self.target_model_estimator is not None
             self._batch_history.append(batch)
-            self._build_last_batch_buffer(batch)
-
-    def _build_last_batch_buffer(self, batch: TrajectoryDataset) -> None:
-        self._build_buffer([batch])
+            buffer = self._new_buffer(target, self.target_model_estimator, float(self.gamma))
+            buffer.add_dataset(batch)
+            self.trajectory_buffer = buffer
 
     # -- training -----------------------------------------------------------------------------------------------
 
@@ -630,13 +638,10 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         buffer = self._require_data()
         weights = self._weights()
-        gradient = self.estimate_gradient()
+        gradient = self._gradient(weights)
         if not np.all(np.isfinite(gradient)):
             raise ValueError(f"the {self.estimator} gradient is not finite ({gradient}); check the data and the step size")
-        if self.estimator in PER_DECISION_ESTIMATORS:
-            self.last_ess = per_decision_effective_sample_size(weights)
-        else:
-            self.last_ess = effective_sample_size(weights[:, -1])
+        self.last_ess = self._ess(weights)
         self.policy.optimizer.zero_grad()
         self.policy.set_gradient(gradient)
         self.policy.optimizer.step()

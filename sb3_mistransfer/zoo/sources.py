@@ -37,7 +37,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -49,6 +48,7 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import __version__
+from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.linear_gaussian import density_family
 from sb3_mistransfer.dataset import FORMAT_VERSION, TrajectoryDataset, collect_dataset
 
@@ -257,15 +257,7 @@ class SourcesPlan:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda stream: stream.write(text.encode()))
 
 
 def _check_task(env_id: str, task: dict[str, Any], where: str) -> gym.Env:

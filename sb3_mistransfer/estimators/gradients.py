@@ -101,11 +101,14 @@ def gpomdp_gradient(
     GPOMDP with the per-(t, d) optimal baseline (no importance weights; on-policy batch only).
 
     ``(1/n) sum_i sum_t G_{i,t,d} (gamma^t r_{i,t} - b_{t,d})``, ``b_{t,d} = sum_i G^2 gamma^t r / sum_i G^2``.
-    Padded steps carry zero reward and must also carry zero score contribution: pass ``cumulative_scores`` and
-    ``discounted_rewards`` already masked (the baseline is fitted on the valid steps only).
+    Episodes that end before the horizon carry zero reward after their end and their cumulative score **frozen**
+    at its last value (not zeroed): survival to step t depends on the earlier actions, so a score masked to zero
+    after the end no longer has mean zero and the baseline term ``G_t b_t`` would bias the estimate. The frozen
+    score is a stopped martingale with mean zero, so the leave-one-out baseline keeps the estimator unbiased; the
+    baseline is fitted over every trajectory, ended ones included.
 
-    :param cumulative_scores: ``(n, T, d)``, zero on padded steps
-    :param discounted_rewards: ``(n, T)``, zero on padded steps
+    :param cumulative_scores: ``(n, T, d)``, frozen after each episode's last step
+    :param discounted_rewards: ``(n, T)``, zero after each episode's last step
     :param baseline: see :func:`optimal_baseline`
     :return: gradient estimate ``(d,)``
     """

@@ -11,54 +11,31 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
-from sb3_mistransfer.buffer import CV_GROUPINGS, TrajectoryBuffer
-from sb3_mistransfer.dataset import Component, TrajectoryDataset, task_key
-from sb3_mistransfer.estimators import (
-    ESTIMATORS,
-    PER_DECISION_ESTIMATORS,
-    TRANSFER_ESTIMATORS,
-    cv_gradient,
-    defensive_batch_size,
-    effective_sample_size,
-    gpomdp_gradient,
-    pdcv_gradient,
-    per_decision_defensive_batch_size,
-    per_decision_effective_sample_size,
-    per_decision_gradient,
-    reinforce_gradient,
-    trajectory_gradient,
-    weights_from_log,
+from sb3_mistransfer.buffer import TrajectoryBuffer
+from sb3_mistransfer.common.seeding import RunSeeds
+from sb3_mistransfer.dataset import Component, TrajectoryDataset
+from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
+from sb3_mistransfer.mis_gpomdp.config import OPTIMIZERS, normalize_estimator, validate_hyperparameters
+from sb3_mistransfer.mis_gpomdp.estimation import (
+    EstimatorSettings,
+    adaptive_batch_size,
+    estimate_gradient,
+    importance_weights,
+    weights_ess,
 )
 from sb3_mistransfer.mis_gpomdp.policies import LinearPolicy
+from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
+from sb3_mistransfer.mis_gpomdp.target import TargetTask, describe_target
 from sb3_mistransfer.models import CancellingModelEstimator, ModelEstimator, make_model_estimator, make_task_model
 from sb3_mistransfer.models.base import TransitionModel
 
 SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
 
-OPTIMIZERS: dict[str, type[th.optim.Optimizer]] = {"sgd": th.optim.SGD, "adam": th.optim.Adam}
-CV_FITS = ("crossfit", "insample")
-BASELINES = ("loo", "insample", "none")
-SOURCE_MODELS = ("known", "estimated")
 #: iterations of the minimum batch that ``learn()`` runs when no budget is given
 DEFAULT_ITERATIONS = 100
-_ESTIMATOR_ALIASES = {name.replace("-", ""): name for name in ESTIMATORS}
-
-
-def normalize_estimator(name: str) -> str:
-    """
-    Canonical estimator name (case-insensitive; ``"pdmis"``, ``"pd_mis"`` and ``"PD-MIS"`` are the same).
-
-    :param name: estimator name
-    :return: one of :data:`sb3_mistransfer.estimators.ESTIMATORS`
-    """
-    if not isinstance(name, str):
-        raise TypeError(f"estimator must be a string, got {type(name).__name__}")
-    key = name.upper().replace("_", "").replace("-", "").replace(" ", "")
-    if key not in _ESTIMATOR_ALIASES:
-        raise ValueError(f"unknown estimator {name!r}; expected one of {ESTIMATORS}")
-    return _ESTIMATOR_ALIASES[key]
 
 
 def _is_policy_spec(value: Any, aliases: dict[str, type[BasePolicy]]) -> bool:
@@ -101,7 +78,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
     :param tensorboard_log: tensorboard log directory
     :param policy_kwargs: policy keyword arguments (see :class:`LinearPolicy`)
     :param verbose: 0 silent, 1 training statistics
-    :param seed: seed of the policy sampler, the env and torch
+    :param seed: seed of the run: the policy sampler, every sub-env and the model estimator get independent
+        generators spawned from ``SeedSequence(seed)`` (python, numpy and torch are seeded with it as in SB3)
     :param device: torch device (the policy is tiny; CPU is the right choice)
     :param _init_setup_model: whether to build the model at construction
     """
@@ -185,89 +163,20 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
-    # -- configuration ------------------------------------------------------------------------------------------
+    # -- setup --------------------------------------------------------------------------------------------------
 
-    def _validate_config(self) -> None:
-        self.estimator = normalize_estimator(self.estimator)
-        if not isinstance(self.optimizer, str) or self.optimizer.lower() not in OPTIMIZERS:
-            raise ValueError(f"unknown optimizer {self.optimizer!r}; expected one of {sorted(OPTIMIZERS)}")
-        self.optimizer = self.optimizer.lower()
-        transfer = self.estimator in TRANSFER_ESTIMATORS
-        if self.adaptive_batch is None:
-            self.adaptive_batch = transfer
-        if self.adaptive_batch and not transfer:
-            raise ValueError(
-                f"adaptive_batch=True needs importance weights; estimator {self.estimator} uses the last batch only "
-                "(set batch_episodes instead)"
-            )
-        for name in ("n_min", "batch_episodes", "cv_folds"):
-            value = getattr(self, name)
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, (int, float, np.integer, np.floating))
-                or not np.isfinite(value)
-                or value != int(value)
-                or value < 1
-            ):
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-            setattr(self, name, int(value))
-        ess_min = self.ess_min
-        numeric = isinstance(ess_min, int | float | np.number) and not isinstance(ess_min, bool)
-        if not numeric or not np.isfinite(ess_min) or ess_min <= 0:
-            raise ValueError(f"ess_min must be a positive number, got {self.ess_min!r}")
-        if self.cv_fit not in CV_FITS:
-            raise ValueError(f"unknown cv_fit {self.cv_fit!r}; expected one of {CV_FITS}")
-        if self.cv_groups not in CV_GROUPINGS:
-            raise ValueError(f"unknown cv_groups {self.cv_groups!r}; expected one of {CV_GROUPINGS}")
-        if self.baseline not in BASELINES:
-            raise ValueError(f"unknown baseline {self.baseline!r}; expected one of {BASELINES}")
-        # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
-        make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
-        if self.source_models not in SOURCE_MODELS:
-            raise ValueError(f"unknown source_models {self.source_models!r}; expected one of {SOURCE_MODELS}")
-        if self.source_models == "estimated":
-            raise ValueError("source_models='estimated' is not available in this version; use 'known'")
-        if not 0.0 <= float(self.gamma) <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
-        policy_kwargs = self.policy_kwargs or {}
-        if "optimizer_class" in policy_kwargs and policy_kwargs["optimizer_class"] is not OPTIMIZERS[self.optimizer]:
-            raise ValueError(
-                "give the optimizer either as optimizer='sgd'|'adam' or as policy_kwargs['optimizer_class'], not both"
-            )
+    @property
+    def estimator_settings(self) -> EstimatorSettings:
+        """The estimator and its options, as the pure estimation functions take them."""
+        return EstimatorSettings(self.estimator, self.cv_fit, self.cv_folds, self.baseline)  # type: ignore[arg-type]
 
-    def _env_attr(self, name: str, default: Any = None) -> Any:
-        assert self.env is not None
-        try:
-            return self.env.get_attr(name, indices=[0])[0]
-        except AttributeError:
-            return default
-
-    def _target_description(self) -> dict[str, Any]:
-        """Everything the buffer needs to know about the target task, read from the (first) env."""
-        spec = self._env_attr("spec")
-        env_id = spec.id if spec is not None else type(self._env_attr("unwrapped")).__name__
-        horizon = self.horizon
-        limit = spec.max_episode_steps if spec is not None else None
-        if horizon is None:
-            horizon = limit if limit is not None else self._env_attr("horizon")
-        if horizon is None or int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"cannot tell the horizon of {env_id}: pass horizon=T or register it with max_episode_steps")
-        horizon = int(horizon)
-        if limit is not None and horizon > limit:
-            raise ValueError(f"horizon {horizon} exceeds the env's time limit {limit}")
-        task = dict(self._env_attr("task", {}) or {})
-        return {
-            "env_id": env_id,
-            "task": task,
-            "key": task_key(env_id, task),
-            "horizon": horizon,
-            "model": self._env_attr("transition_model"),
-            "reward_fn": self._env_attr("reward_fn"),
-            "gamma": self._env_attr("gamma"),
-        }
+    @property
+    def is_transfer(self) -> bool:
+        """Whether the estimator reuses every stored trajectory (IS ... PDCV) rather than the last batch only."""
+        return self.estimator in TRANSFER_ESTIMATORS
 
     def _setup_model(self) -> None:
-        self._validate_config()
+        validate_hyperparameters(self)
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         policy_kwargs = dict(self.policy_kwargs or {})
@@ -276,15 +185,32 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, use_sde=False, **policy_kwargs
         )
         self.policy = self.policy.to(self.device)
-        self._action_rng = np.random.default_rng(self.seed)
         self._mid_episode: np.ndarray | None = None
-        self._batch_history: list[TrajectoryDataset] = []
         self.batch_size_episodes = 0
         self.last_ess = float("nan")
         self.trajectory_buffer: TrajectoryBuffer | None = None
         self.target_model_estimator: ModelEstimator | None = None
         if self.env is not None:
             self._build_buffer(self._source_datasets())
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """
+        Seed the run: python, numpy and torch with ``seed`` (as SB3 does), and independent generators spawned from
+        ``SeedSequence(seed)`` for the policy sampler, the sub-envs (``VecEnv.seed``, used at the next reset), the
+        action space and the model estimator. Never two generators from the same integer: an action sampler with
+        the env's stream would replay the env's noise as policy noise.
+
+        :param seed: the run's seed (None: fresh entropy, nothing else is seeded)
+        """
+        seeds = RunSeeds(seed)
+        self._seeds = seeds
+        self._action_rng = seeds.generator("policy")
+        if seed is None:
+            return
+        set_random_seed(seed, using_cuda=self.device.type == th.device("cuda").type)
+        self.action_space.seed(seeds.integer("action_space"))
+        if self.env is not None:
+            self.env.seed(seeds.integer("envs"))
 
     def _source_datasets(self) -> list[TrajectoryDataset]:
         """The ``sources`` argument as the list of datasets the buffer starts with (empty for GPOMDP/REINFORCE)."""
@@ -293,43 +219,47 @@ class MISGPOMDP(OnPolicyAlgorithm):
             sources = TrajectoryDataset.load(sources)
         elif sources is not None and not isinstance(sources, TrajectoryDataset):
             raise TypeError(f"sources must be a TrajectoryDataset or a path to one, got {type(sources).__name__}")
-        if sources is not None and self.estimator not in TRANSFER_ESTIMATORS:
+        if sources is not None and not self.is_transfer:
             warnings.warn(f"estimator {self.estimator} uses only the last target batch: the sources are ignored", stacklevel=3)
-        return [sources] if sources is not None and self.estimator in TRANSFER_ESTIMATORS else []
+        return [sources] if sources is not None and self.is_transfer else []
+
+    def _target_model_estimator(self, target: TargetTask, datasets: list[TrajectoryDataset]) -> ModelEstimator | None:
+        """The target-model estimator of a transfer estimator (None for the on-policy ones, which need no densities)."""
+        if not self.is_transfer:
+            return None
+        estimator: ModelEstimator
+        if (
+            self.model_estimator == "ideal"
+            and target.model is None
+            and all(c.task_key == target.key for d in datasets for c in d.components)
+        ):
+            # Sample reuse only: every component shares the target dynamics, so the model cancels exactly.
+            estimator = CancellingModelEstimator()
+        else:
+            estimator = make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
+        estimator.setup(target.model, target.env_id, target.task, self.observation_space, self.action_space)  # type: ignore[arg-type]
+        return estimator
 
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
         """(Re)build the buffer and the target-model estimator for the current env and add ``datasets``."""
         assert self.env is not None
         if unwrap_vec_normalize(self.env) is not None:
             raise ValueError("VecNormalize changes observations over time, which breaks trajectory reuse; use raw envs")
-        target = self._target_description()
-        gamma = float(target["gamma"]) if self._gamma_from_env and target["gamma"] is not None else float(self.gamma)
-        transfer = self.estimator in TRANSFER_ESTIMATORS
-        estimator: ModelEstimator
-        if not transfer:
-            estimator = CancellingModelEstimator()  # the last batch alone: its own model cancels
-        elif (
-            self.model_estimator == "ideal"
-            and target["model"] is None
-            and all(c.task_key == target["key"] for d in datasets for c in d.components)
-        ):
-            # Sample reuse only: every component shares the target dynamics, so the model cancels exactly.
-            estimator = CancellingModelEstimator()
-        else:
-            estimator = make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
-        estimator.setup(target["model"], target["env_id"], target["task"], self.observation_space, self.action_space)  # type: ignore[arg-type]
+        target = describe_target(self.env, self.horizon)
+        gamma = float(target.gamma) if self._gamma_from_env and target.gamma is not None else float(self.gamma)
+        estimator = self._target_model_estimator(target, datasets)
         buffer = self._new_buffer(target, estimator, gamma)
         for dataset in datasets:
-            other_envs = sorted({c.env_id for c in dataset.components} - {target["env_id"]})
+            other_envs = sorted({c.env_id for c in dataset.components} - {target.env_id})
             if other_envs:
                 # Legitimate (e.g. LQR-v0 data for LQG1D-v0) when spaces and rewards agree, but worth a word.
                 warnings.warn(
-                    f"sources come from {other_envs}, not the target {target['env_id']}: their densities use their own "
+                    f"sources come from {other_envs}, not the target {target.env_id}: their densities use their own "
                     "models and their rewards are re-scored with the target's reward_fn",
                     stacklevel=3,
                 )
             buffer.add_dataset(dataset)
-        if datasets and not estimator.fixed and estimator.update(buffer):
+        if datasets and estimator is not None and not estimator.fixed and estimator.update(buffer):
             buffer.set_target_model(estimator)
         # Commit only now: a refused dataset (load_dataset, set_env) leaves the model's data as it was.
         self.gamma = gamma
@@ -337,17 +267,17 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.target_model_estimator = estimator
         self.trajectory_buffer = buffer
 
-    def _new_buffer(self, target: dict[str, Any], estimator: ModelEstimator, gamma: float) -> TrajectoryBuffer:
-        """An empty buffer for the target described by ``target`` (see :meth:`_target_description`)."""
+    def _new_buffer(self, target: TargetTask, estimator: ModelEstimator | None, gamma: float) -> TrajectoryBuffer:
+        """An empty buffer for ``target``; without a model estimator it keeps no mixture cache."""
         return TrajectoryBuffer(
-            horizon=target["horizon"],
+            horizon=target.horizon,
             obs_dim=int(np.prod(self.observation_space.shape)),  # type: ignore[arg-type]
             action_dim=int(np.prod(self.action_space.shape)),  # type: ignore[arg-type]
             gamma=gamma,
-            target_key=target["key"],
+            target_key=target.key,
             target_model=estimator,
             model_resolver=self._resolve_model,
-            target_reward_fn=target["reward_fn"],
+            target_reward_fn=target.reward_fn,
             cv_groups=self.cv_groups,  # type: ignore[arg-type]
         )
 
@@ -368,30 +298,23 @@ class MISGPOMDP(OnPolicyAlgorithm):
             # Built without an env (e.g. ``load(path, sources=...)`` without env): the sources were not added yet.
             self._build_buffer(self._source_datasets())
             return
-        if self.estimator not in TRANSFER_ESTIMATORS:
+        target = describe_target(self.env, self.horizon)  # type: ignore[arg-type]
+        if not self.is_transfer:
             self._build_buffer([])
-            return
-        target = self._target_description()
-        if target["key"] != self.trajectory_buffer.target_key or self.trajectory_buffer.horizon != target["horizon"]:
+        elif target.key != self.trajectory_buffer.target_key or self.trajectory_buffer.horizon != target.horizon:
             self._build_buffer([self.dataset()] if self.dataset_size() else [])
 
     # -- data ---------------------------------------------------------------------------------------------------
 
     def dataset_size(self) -> int:
         """:return: number of stored trajectories (sources and target batches)."""
-        if self.estimator in TRANSFER_ESTIMATORS:
-            return 0 if self.trajectory_buffer is None else len(self.trajectory_buffer)
-        return sum(d.n_trajectories for d in self._batch_history)
+        return 0 if self.trajectory_buffer is None else len(self.trajectory_buffer)
 
     def dataset(self) -> TrajectoryDataset:
         """:return: every stored trajectory (sources and all target batches) with component metadata."""
-        if self.estimator in TRANSFER_ESTIMATORS:
-            if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
-                raise ValueError("no trajectories stored yet")
-            return self.trajectory_buffer.to_dataset()
-        if not self._batch_history:
+        if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
             raise ValueError("no trajectories stored yet")
-        return self._batch_history[0].merge(*self._batch_history[1:])
+        return self.trajectory_buffer.to_dataset()
 
     def save_dataset(self, path: str | os.PathLike[str]) -> None:
         """
@@ -409,10 +332,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         :param path: file path or dataset
         """
         dataset = path if isinstance(path, TrajectoryDataset) else TrajectoryDataset.load(path)
-        if self.estimator in TRANSFER_ESTIMATORS:
-            self._build_buffer([dataset])
-        else:
-            self._batch_history = [dataset]
+        self._build_buffer([dataset])
 
     # -- policy parameters --------------------------------------------------------------------------------------
 
@@ -434,82 +354,36 @@ class MISGPOMDP(OnPolicyAlgorithm):
         return self.trajectory_buffer
 
     def _weights(self) -> np.ndarray:
-        """Per-decision weights ``(N, T)`` of the chosen estimator at the current policy."""
-        buffer = self._require_data()
-        family, theta = self.policy.density_family(), self.policy.get_params()
-        if self.estimator in ("IS", "PD-IS"):
-            return weights_from_log(buffer.log_is_weights(family, theta))
-        if self.estimator in TRANSFER_ESTIMATORS:
-            return weights_from_log(buffer.log_mis_weights(family, theta))
-        return np.ones((len(buffer), buffer.horizon))
+        """Per-decision weights ``(n, T)`` of the estimator's data at the current policy."""
+        return importance_weights(
+            self.estimator_settings, self._require_data(), self.policy.density_family(), self.policy.get_params()
+        )
 
-    def _ess(self, weights: np.ndarray) -> float:
-        """ESS of per-decision weights ``(N, T)``: minimum over t for per-decision estimators, else trajectory ESS."""
-        if self.estimator in PER_DECISION_ESTIMATORS:
-            return per_decision_effective_sample_size(weights)
-        return effective_sample_size(weights[:, -1])
+    def _gradient(self, weights: np.ndarray) -> np.ndarray:
+        """The estimator's gradient given the weights of :meth:`_weights` at the current policy."""
+        return estimate_gradient(
+            self.estimator_settings, self._require_data(), weights, self.policy.density_family(), self.policy.get_params()
+        )
 
     def estimate_gradient(self) -> np.ndarray:
         """:return: the chosen estimator's gradient of the expected return at the current policy, on the stored data."""
         return self._gradient(self._weights())
 
-    def _gradient(self, weights: np.ndarray) -> np.ndarray:
-        """The estimator's gradient given the weights of :meth:`_weights` at the current policy."""
-        buffer = self._require_data()
-        family, theta = self.policy.density_family(), self.policy.get_params()
-        scores = buffer.cumulative_scores(family, theta)
-        discounted = buffer.discounted_rewards()
-        name = self.estimator
-        if name == "GPOMDP":
-            return gpomdp_gradient(scores * buffer.mask[:, :, None], discounted, self.baseline)  # type: ignore[arg-type]
-        if name == "REINFORCE":
-            return reinforce_gradient(scores[:, -1], discounted.sum(axis=1), self.baseline)  # type: ignore[arg-type]
-        if name in ("IS", "MIS"):
-            return trajectory_gradient(weights[:, -1], scores[:, -1], discounted.sum(axis=1))
-        if name in ("PD-IS", "PD-MIS"):
-            return per_decision_gradient(weights, scores, discounted)
-        psi, alpha_groups = buffer.control_variates()
-        alpha = buffer.component_sizes / len(buffer)
-        if name == "CV":
-            return cv_gradient(
-                weights[:, -1],
-                scores[:, -1],
-                discounted.sum(axis=1),
-                psi[:, -1],
-                alpha_groups,
-                buffer.component,
-                alpha,
-                self.cv_fit,  # type: ignore[arg-type]
-                self.cv_folds,
-            )
-        return pdcv_gradient(
-            weights,
-            scores,
-            discounted,
-            psi,
-            alpha_groups,
-            buffer.component,
-            alpha,
-            self.cv_fit,  # type: ignore[arg-type]
-            self.cv_folds,
-        )
-
     def effective_sample_size(self) -> float:
         """:return: ESS of the estimator's weights on the stored data (minimum over t for per-decision estimators)."""
         if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
             return 0.0
-        return self._ess(self._weights())
+        return weights_ess(self.estimator_settings, self._weights())
 
     def next_batch_size(self) -> int:
         """:return: the number of episodes the next iteration collects (Prop. A.2 on the current data, or fixed)."""
         if not self.adaptive_batch:
             return int(self.batch_episodes)
         if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
-            return defensive_batch_size(np.zeros(0), self.n_min, self.ess_min)
-        weights = self._weights()
-        if self.estimator in PER_DECISION_ESTIMATORS:
-            return per_decision_defensive_batch_size(weights, self.n_min, self.ess_min)
-        return defensive_batch_size(weights[:, -1], self.n_min, self.ess_min)
+            weights = np.zeros((0, 1))
+        else:
+            weights = self._weights()
+        return adaptive_batch_size(self.estimator_settings, weights, self.n_min, self.ess_min)
 
     # -- rollouts -----------------------------------------------------------------------------------------------
 
@@ -529,23 +403,19 @@ class MISGPOMDP(OnPolicyAlgorithm):
         assert self.trajectory_buffer is not None
         self.policy.set_training_mode(False)
         n_envs = env.num_envs
-        horizon = self.trajectory_buffer.horizon
         n_episodes = self.next_batch_size()
         self.batch_size_episodes = n_episodes
-        quotas = np.array([(n_episodes + i) // n_envs for i in range(n_envs)], dtype=np.int64)
         if self._mid_episode is None or self._mid_episode.any():
             self._last_obs = env.reset()  # type: ignore[assignment]
             self._last_episode_starts = np.ones((n_envs,), dtype=bool)
         family, theta = self.policy.density_family(), self.policy.get_params()
         low, high = self.action_space.low, self.action_space.high  # type: ignore[attr-defined]
         action_shape = self.action_space.shape
-        counted = np.zeros(n_envs, dtype=np.int64)
-        skipping = np.zeros(n_envs, dtype=bool)  # an episode cut at the horizon: wait for its end
-        current: list[dict[str, list[Any]]] = [self._empty_episode() for _ in range(n_envs)]
-        episodes: list[dict[str, Any]] = []
+        buffer = self.trajectory_buffer
+        recorder = EpisodeRecorder(episode_quotas(n_episodes, n_envs), buffer.horizon, buffer.obs_dim, buffer.action_dim)
         callback.on_rollout_start()
         obs = np.asarray(self._last_obs, dtype=np.float64).reshape(n_envs, -1)
-        while (counted < quotas).any():
+        while not recorder.complete:
             actions = family.sample(theta, obs, self._action_rng)
             clipped_actions = np.clip(actions, low, high)
             new_obs, rewards, dones, infos = env.step(clipped_actions.reshape((n_envs, *action_shape)))  # type: ignore[misc]
@@ -556,84 +426,48 @@ class MISGPOMDP(OnPolicyAlgorithm):
                 self._last_obs = new_obs  # type: ignore[assignment]
                 return False
             flat_new = np.asarray(new_obs, dtype=np.float64).reshape(n_envs, -1)
-            finished_infos, finished_dones = [], []
-            for i in range(n_envs):
-                if counted[i] < quotas[i] and not skipping[i]:
-                    next_obs = infos[i]["terminal_observation"] if dones[i] else flat_new[i]
-                    episode = current[i]
-                    episode["observations"].append(obs[i].copy())
-                    episode["actions"].append(actions[i].copy())
-                    episode["rewards"].append(float(rewards[i]))
-                    episode["next_observations"].append(np.asarray(next_obs, dtype=np.float64).reshape(-1))
-                    cut = len(episode["rewards"]) >= horizon and not dones[i]
-                    if dones[i] or cut:
-                        truncated = bool(infos[i].get("TimeLimit.truncated", False)) or cut
-                        terminated = bool(dones[i]) and not truncated
-                        episodes.append(self._finish_episode(episode, terminated=terminated, truncated=truncated))
-                        current[i] = self._empty_episode()
-                        counted[i] += 1
-                        skipping[i] = cut
-                        if dones[i]:
-                            finished_infos.append(infos[i])
-                            finished_dones.append(True)
-                elif skipping[i] and dones[i]:
-                    skipping[i] = False
+            finished_infos = recorder.record(obs, actions, np.asarray(rewards, dtype=np.float64), flat_new, dones, infos)
             if finished_infos:
-                self._update_info_buffer(finished_infos, np.array(finished_dones))
+                self._update_info_buffer(finished_infos, np.ones(len(finished_infos), dtype=bool))
             obs = flat_new
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
-        self._add_batch(episodes)
+        self._add_batch(recorder)
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
 
-    @staticmethod
-    def _empty_episode() -> dict[str, list[Any]]:
-        return {"observations": [], "actions": [], "rewards": [], "next_observations": []}
-
-    @staticmethod
-    def _finish_episode(episode: dict[str, list[Any]], terminated: bool, truncated: bool) -> dict[str, Any]:
-        return {
-            "observations": np.array(episode["observations"]),
-            "actions": np.array(episode["actions"]),
-            "rewards": np.array(episode["rewards"]),
-            "next_observations": np.array(episode["next_observations"]),
-            "terminated": terminated,
-            "truncated": truncated,
-        }
-
-    def _add_batch(self, episodes: list[dict[str, Any]]) -> None:
+    def _add_batch(self, recorder: EpisodeRecorder) -> None:
         """Store a finished batch as a new target component (and refit an estimated target model)."""
-        assert self.trajectory_buffer is not None
-        target = self._target
+        buffer = self.trajectory_buffer
+        assert buffer is not None
         meta = Component(
-            env_id=target["env_id"],
-            task=target["task"],
+            env_id=self._target.env_id,
+            task=self._target.task,
             policy=type(self.policy).__name__,
             policy_kwargs=self.policy.density_family().density_kwargs(),
             policy_params=self.policy.get_params(),
             origin="target",
-            info={"iteration": int(self._n_updates), "max_episode_steps": self.trajectory_buffer.horizon},
+            info={"iteration": int(self._n_updates), "max_episode_steps": buffer.horizon},
         )
-        batch = TrajectoryDataset.from_episodes(episodes, [0] * len(episodes), [meta])
-        if self.estimator in TRANSFER_ESTIMATORS:
-            self.trajectory_buffer.add_dataset(batch)
-            estimator = self.target_model_estimator
-            if estimator is not None and not estimator.fixed and estimator.update(self.trajectory_buffer):
-                self.trajectory_buffer.set_target_model(estimator)
-        else:
-            # GPOMDP / REINFORCE use the last batch only: a fresh one-component buffer, the history kept for export.
-            assert self.target_model_estimator is not None
-            self._batch_history.append(batch)
-            buffer = self._new_buffer(target, self.target_model_estimator, float(self.gamma))
-            buffer.add_dataset(batch)
-            self.trajectory_buffer = buffer
+        buffer.add_component(
+            meta,
+            recorder.observations,
+            recorder.actions,
+            recorder.rewards,
+            recorder.next_observations,
+            recorder.lengths,
+            recorder.terminated,
+            recorder.truncated,
+        )
+        estimator = self.target_model_estimator
+        if estimator is not None and not estimator.fixed and estimator.update(buffer):
+            buffer.set_target_model(estimator)
 
     # -- training -----------------------------------------------------------------------------------------------
 
     def train(self) -> None:
-        """One gradient-ascent step with the chosen estimator on all stored data, then log the statistics."""
+        """One gradient-ascent step with the chosen estimator on the stored data, then log the statistics."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         buffer = self._require_data()
@@ -641,7 +475,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         gradient = self._gradient(weights)
         if not np.all(np.isfinite(gradient)):
             raise ValueError(f"the {self.estimator} gradient is not finite ({gradient}); check the data and the step size")
-        self.last_ess = self._ess(weights)
+        self.last_ess = weights_ess(self.estimator_settings, weights)
         self.policy.optimizer.zero_grad()
         self.policy.set_gradient(gradient)
         self.policy.optimizer.step()
@@ -736,8 +570,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "sources",
             "trajectory_buffer",
             "target_model_estimator",
-            "_batch_history",
             "_action_rng",
+            "_seeds",
             "_target",
             "_mid_episode",
         ]

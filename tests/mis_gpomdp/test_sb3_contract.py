@@ -31,6 +31,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import MISGPOMDP, LinearPolicy, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.mis_gpomdp import mis_gpomdp as mis_gpomdp_module
+from sb3_mistransfer.mis_gpomdp.estimation import estimation_rows
 
 LQG = "mistransfer/LQG1D-v0"
 CARTPOLE = "mistransfer/ContinuousCartPole-v0"
@@ -310,7 +311,8 @@ def test_stop_training_on_max_episodes() -> None:
     assert stop.n_episodes == 12
     assert model.num_timesteps == 12 * LQG_T
     assert model._n_updates == 2  # the third batch (episodes 11-15) was interrupted and discarded
-    assert len(model.trajectory_buffer) == 5
+    # Both finished batches are stored (one data path for every estimator); GPOMDP estimates from the last one.
+    assert model.trajectory_buffer.component_sizes.tolist() == [5, 5]
     assert model.dataset_size() == 10
     assert recorder.rollout_starts == 3
     assert recorder.rollout_ends == 2
@@ -654,8 +656,15 @@ def test_no_transfer_estimators_use_a_fixed_batch_of_ten(estimator: str) -> None
     assert model.next_batch_size() == 10
     run_iterations(model, 2)
     assert model.batch_size_episodes == 10
-    assert len(model.trajectory_buffer) == 10  # the last batch only
-    assert model.trajectory_buffer.n_components == 1
+    # Every batch is stored, but the estimate uses the last batch only: it equals the estimate of a learner that
+    # holds nothing but that batch.
+    buffer = model.trajectory_buffer
+    assert buffer.component_sizes.tolist() == [10, 10]
+    assert estimation_rows(model.estimator_settings, buffer) == slice(10, 20)
+    last_only = MISGPOMDP(LQG, estimator=estimator, seed=1)
+    last_only.load_dataset(model.dataset().select_components([1]))
+    last_only.set_policy_params(model.get_policy_params())
+    np.testing.assert_allclose(last_only.estimate_gradient(), model.estimate_gradient(), rtol=1e-12)
     assert model.dataset_size() == 20
     assert model.num_timesteps == 2 * 10 * LQG_T
 

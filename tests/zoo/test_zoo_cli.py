@@ -30,7 +30,7 @@ TRAIN_RUNS: dict[str, tuple[str, str, int, list[str]]] = {
     "mis_gpomdp-minigolf": (
         "mis_gpomdp",
         MINIGOLF,
-        300,
+        800,  # two batches of at most ess_min = 20 episodes of at most 20 steps: at least two updates
         ["--seed", "0", "--eval-freq", "-1", "--progress", "-params", *SMALL_SOURCES],
     ),
     "gpomdp-lqg": (

@@ -1,0 +1,368 @@
+"""
+TrajectoryStorage: the trajectories a learner holds, padded to the target horizon, grouped in components.
+
+Storage only: no densities are evaluated here (the mixture caches live in :mod:`sb3_mistransfer.common.mixture_cache`).
+Rows are appended one component at a time and can be evicted by whole components; arrays double when full.
+"""
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily, density_family
+from sb3_mistransfer.dataset import Component, TrajectoryDataset
+
+RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+_STEP_ARRAYS = ("observations", "actions", "next_observations", "raw_rewards", "rewards", "mask")
+_ROW_ARRAYS = ("lengths", "terminated", "truncated", "component")
+
+
+@dataclass
+class StoredComponent:
+    """One component in storage: its metadata, density family, task and rows (``group``: control-variate group)."""
+
+    meta: Component
+    family: LinearGaussianFamily
+    task_index: int
+    rows: slice
+    group: int = -1
+
+    @property
+    def size(self) -> int:
+        return self.rows.stop - self.rows.start
+
+    @property
+    def params(self) -> np.ndarray:
+        return self.meta.policy_params
+
+
+@dataclass
+class PreparedComponent:
+    """A validated component fitted to the storage horizon, not yet stored (see :meth:`TrajectoryStorage.prepare`)."""
+
+    meta: Component
+    family: LinearGaussianFamily
+    task_index: int
+    new_task_key: str | None
+    observations: np.ndarray
+    actions: np.ndarray
+    next_observations: np.ndarray
+    raw_rewards: np.ndarray
+    rewards: np.ndarray
+    mask: np.ndarray
+    lengths: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.lengths.shape[0])
+
+    @property
+    def is_target(self) -> bool:
+        return self.task_index == 0
+
+
+class TrajectoryStorage:
+    """
+    Padded ``(N, T, ...)`` arrays of every stored trajectory, with masks, component and task bookkeeping.
+
+    Task 0 is the target task; other tasks are numbered in order of appearance. Trajectories of other tasks
+    are re-scored with the target's reward function (the recorded rewards are kept for export).
+
+    :param horizon: episode horizon T of the target task (longer trajectories are cut, shorter ones padded)
+    :param obs_dim: flat observation dimension
+    :param action_dim: flat action dimension
+    :param gamma: discount factor
+    :param target_key: task key (:func:`sb3_mistransfer.dataset.task_key`) of the target task
+    :param target_reward_fn: the target's ``reward_fn(s, a, s')`` (None keeps recorded rewards, i.e. assumes every
+        task shares the reward function)
+    :param initial_capacity: preallocated trajectories
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        obs_dim: int,
+        action_dim: int,
+        gamma: float,
+        target_key: str,
+        target_reward_fn: RewardFn | None = None,
+        initial_capacity: int = 64,
+    ) -> None:
+        self.horizon = int(horizon)
+        self.obs_dim = int(obs_dim)
+        self.action_dim = int(action_dim)
+        self.gamma = float(gamma)
+        self.target_key = target_key
+        self.target_reward_fn = target_reward_fn
+        self.task_keys: list[str] = [target_key]
+        self.components: list[StoredComponent] = []
+        self.n = 0
+        self._discounts = self.gamma ** np.arange(self.horizon)
+        self._arrays: dict[str, np.ndarray] = {}
+        self._capacity = 0
+        self._allocate(max(1, int(initial_capacity)))
+
+    # -- allocation ---------------------------------------------------------------------------------------------
+
+    def _allocate(self, capacity: int) -> None:
+        shape = (capacity, self.horizon)
+        arrays = {
+            "observations": np.zeros((*shape, self.obs_dim)),
+            "actions": np.zeros((*shape, self.action_dim)),
+            "next_observations": np.zeros((*shape, self.obs_dim)),
+            "raw_rewards": np.zeros(shape),
+            "rewards": np.zeros(shape),
+            "mask": np.zeros(shape, dtype=bool),
+            "lengths": np.zeros(capacity, dtype=np.int64),
+            "terminated": np.zeros(capacity, dtype=bool),
+            "truncated": np.zeros(capacity, dtype=bool),
+            "component": np.zeros(capacity, dtype=np.int64),
+        }
+        for key, array in self._arrays.items():
+            arrays[key][: self.n] = array[: self.n]
+        self._arrays = arrays
+        self._capacity = capacity
+
+    def capacity_for(self, n_new: int) -> int:
+        """:return: the capacity after room is made for ``n_new`` more rows (doubling)."""
+        if self.n + n_new <= self._capacity:
+            return self._capacity
+        return max(self.n + n_new, 2 * self._capacity)
+
+    # -- views --------------------------------------------------------------------------------------------------
+
+    def view(self, key: str) -> np.ndarray:
+        return self._arrays[key][: self.n]
+
+    @property
+    def observations(self) -> np.ndarray:
+        return self.view("observations")
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self.view("actions")
+
+    @property
+    def next_observations(self) -> np.ndarray:
+        return self.view("next_observations")
+
+    @property
+    def rewards(self) -> np.ndarray:
+        """``(N, T)`` rewards under the *target* reward function (zero on padded steps)."""
+        return self.view("rewards")
+
+    @property
+    def raw_rewards(self) -> np.ndarray:
+        """``(N, T)`` rewards as recorded in each trajectory's own task."""
+        return self.view("raw_rewards")
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.view("mask")
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return self.view("lengths")
+
+    @property
+    def component(self) -> np.ndarray:
+        return self.view("component")
+
+    @property
+    def n_components(self) -> int:
+        return len(self.components)
+
+    @property
+    def component_sizes(self) -> np.ndarray:
+        return np.array([c.size for c in self.components], dtype=np.int64)
+
+    @property
+    def n_target_components(self) -> int:
+        return sum(1 for c in self.components if c.task_index == 0)
+
+    def rows_of(self, j: int) -> slice:
+        return self.components[j].rows
+
+    def task_of_rows(self) -> np.ndarray:
+        """``(N,)`` task index of every stored trajectory."""
+        return np.array([c.task_index for c in self.components], dtype=np.int64)[self.component]
+
+    def discounted_rewards(self, rows: slice | None = None) -> np.ndarray:
+        """``(n, T)`` ``gamma^t r_t`` with target rewards, zero on padded steps, of ``rows`` (default all)."""
+        rewards = self.rewards if rows is None else self.rewards[rows]
+        return rewards * self._discounts[None, :]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def last_target_component(self) -> int:
+        """:return: index of the most recent component collected in the target task."""
+        for j in range(len(self.components) - 1, -1, -1):
+            if self.components[j].task_index == 0:
+                return j
+        raise ValueError("no trajectories of the target task are stored yet")
+
+    # -- adding data --------------------------------------------------------------------------------------------
+
+    def _fit_horizon(self, array: np.ndarray) -> np.ndarray:
+        length = array.shape[1]
+        if length >= self.horizon:
+            return array[:, : self.horizon]
+        pad = [(0, 0), (0, self.horizon - length)] + [(0, 0)] * (array.ndim - 2)
+        return np.pad(array, pad)
+
+    def prepare(
+        self,
+        meta: Component,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_observations: np.ndarray,
+        lengths: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> PreparedComponent:
+        """
+        Validate one component and fit it to the horizon without storing anything.
+
+        :return: the prepared component, to be stored with :meth:`commit`
+        """
+        n_new = int(np.asarray(lengths).shape[0])
+        if n_new == 0:
+            raise ValueError("a component needs at least one trajectory")
+        family = density_family(meta.policy, meta.policy_kwargs, self.obs_dim, self.action_dim)
+        if meta.policy_params.shape[0] != family.n_mean_params:
+            raise ValueError(
+                f"component {meta.env_id} {meta.task}: behaviour parameters have {meta.policy_params.shape[0]} entries, "
+                f"policy {meta.policy} {meta.policy_kwargs} expects {family.n_mean_params}"
+            )
+        recorded_lengths = np.asarray(lengths, dtype=np.int64)
+        cut = recorded_lengths > self.horizon
+        fitted_lengths = np.minimum(recorded_lengths, self.horizon)
+        obs = self._fit_horizon(np.asarray(observations, dtype=np.float64).reshape(n_new, -1, self.obs_dim))
+        act = self._fit_horizon(np.asarray(actions, dtype=np.float64).reshape(n_new, -1, self.action_dim))
+        nxt = self._fit_horizon(np.asarray(next_observations, dtype=np.float64).reshape(n_new, -1, self.obs_dim))
+        raw = self._fit_horizon(np.asarray(rewards, dtype=np.float64).reshape(n_new, -1))
+        mask = np.arange(self.horizon)[None, :] < fitted_lengths[:, None]
+        for name, values in (("observations", obs), ("actions", act), ("next_observations", nxt), ("rewards", raw)):
+            if not np.all(np.isfinite(values[mask])):
+                raise ValueError(f"{name} of component {meta.env_id} {meta.task} contain non-finite values")
+        key = meta.task_key
+        task_index = self.task_keys.index(key) if key in self.task_keys else len(self.task_keys)
+        is_target = task_index == 0
+        obs = np.where(mask[..., None], obs, 0.0)
+        act = np.where(mask[..., None], act, 0.0)
+        nxt = np.where(mask[..., None], nxt, 0.0)
+        raw = np.where(mask, raw, 0.0)
+        return PreparedComponent(
+            meta=meta,
+            family=family,
+            task_index=task_index,
+            new_task_key=None if task_index < len(self.task_keys) else key,
+            observations=obs,
+            actions=act,
+            next_observations=nxt,
+            raw_rewards=raw,
+            rewards=raw if is_target else self._target_rewards(obs, act, nxt, raw, mask),
+            mask=mask,
+            lengths=fitted_lengths,
+            terminated=np.asarray(terminated, dtype=bool) & ~cut,
+            truncated=np.asarray(truncated, dtype=bool) | cut,
+        )
+
+    def _target_rewards(
+        self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray, raw: np.ndarray, mask: np.ndarray
+    ) -> np.ndarray:
+        if self.target_reward_fn is None:
+            return raw
+        rescored = np.zeros(mask.shape)
+        values = np.asarray(self.target_reward_fn(obs[mask], act[mask], nxt[mask]), dtype=np.float64)
+        if values.shape != (int(mask.sum()),) or not np.all(np.isfinite(values)):
+            raise ValueError("the target reward_fn must return one finite reward per transition")
+        rescored[mask] = values
+        return rescored
+
+    def commit(self, prepared: PreparedComponent) -> StoredComponent:
+        """
+        Store a prepared component (its task is registered if new).
+
+        :return: the stored component record
+        """
+        if prepared.new_task_key is not None:
+            if prepared.task_index != len(self.task_keys):
+                raise RuntimeError("a prepared component is stale: storage changed since prepare()")
+            self.task_keys.append(prepared.new_task_key)
+        capacity = self.capacity_for(prepared.size)
+        if capacity != self._capacity:
+            self._allocate(capacity)
+        rows = slice(self.n, self.n + prepared.size)
+        arrays = self._arrays
+        for key in (*_STEP_ARRAYS, "lengths", "terminated", "truncated"):
+            arrays[key][rows] = getattr(prepared, key)
+        arrays["component"][rows] = len(self.components)
+        record = StoredComponent(prepared.meta, prepared.family, prepared.task_index, rows)
+        self.components.append(record)
+        self.n = rows.stop
+        return record
+
+    # -- eviction -----------------------------------------------------------------------------------------------
+
+    def keep_rows_mask(self, evicted: list[int]) -> np.ndarray:
+        """:return: ``(N,)`` True for the rows that survive evicting the given components."""
+        keep = np.ones(self.n, dtype=bool)
+        for j in evicted:
+            keep[self.components[j].rows] = False
+        return keep
+
+    def evict(self, evicted: list[int]) -> np.ndarray:
+        """
+        Remove whole components; the others keep their order and are renumbered.
+
+        :param evicted: component indices
+        :return: ``(N_old,)`` mask of the rows that were kept
+        """
+        keep = self.keep_rows_mask(evicted)
+        n_kept = int(keep.sum())
+        for key in (*_STEP_ARRAYS, *_ROW_ARRAYS):
+            array = self._arrays[key]
+            array[:n_kept] = array[: self.n][keep]
+            array[n_kept : self.n] = 0
+        survivors = [c for j, c in enumerate(self.components) if j not in set(evicted)]
+        start = 0
+        for index, comp in enumerate(survivors):
+            comp.rows = slice(start, start + comp.size)
+            self._arrays["component"][comp.rows] = index
+            start = comp.rows.stop
+        self.components = survivors
+        self.n = n_kept
+        return keep
+
+    # -- export -------------------------------------------------------------------------------------------------
+
+    def to_dataset(self, components: list[int] | None = None) -> TrajectoryDataset:
+        """
+        Trajectories with their recorded (not re-scored) rewards and component metadata.
+
+        :param components: component indices to export (default all)
+        """
+        if self.n == 0:
+            raise ValueError("the buffer holds no trajectories")
+        dataset = TrajectoryDataset(
+            self.observations,
+            self.actions,
+            self.raw_rewards,
+            self.next_observations,
+            self.lengths,
+            self.view("terminated"),
+            self.view("truncated"),
+            self.component,
+            [c.meta for c in self.components],
+        )
+        return dataset if components is None else dataset.select_components(components)
+
+    def component_metadata(self) -> list[Mapping[str, Any]]:
+        return [c.meta.to_json() | {"episodes": c.size, "group": c.group} for c in self.components]

@@ -1,4 +1,10 @@
-"""Environments of the MIS transfer paper; importing this package registers the ``mistransfer/*`` ids."""
+"""Environments of the MIS transfer paper; importing this package registers the ``mistransfer/*`` ids.
+
+``envs.make_vec_env`` (batched simulation as a Stable-Baselines3 VecEnv, :mod:`envs.vec_env`) is imported on first
+use, so that ``import envs`` stays as light as gymnasium (SB3 brings torch).
+"""
+
+from typing import TYPE_CHECKING, Any
 
 import gymnasium
 
@@ -6,6 +12,12 @@ from envs.cartpole import CartPoleModel, ContinuousCartPoleEnv
 from envs.common import MisTransferEnv, TransitionModel
 from envs.lqg import LQG1DEnv, LQG1DModel, LQREnv, LQRModel
 from envs.minigolf import MinigolfEnv, MinigolfModel
+from envs.streams import CopyStreams
+
+if TYPE_CHECKING:
+    from envs.vec_env import MisTransferVecEnv, make_vec_env
+
+_LAZY = ("MisTransferVecEnv", "make_vec_env")
 
 #: id -> (string entry point, max_episode_steps); string entry points keep SubprocVecEnv workers importable
 ENV_IDS: dict[str, tuple[str, int]] = {
@@ -25,10 +37,20 @@ def register_envs() -> None:
 
 register_envs()
 
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        from envs import vec_env
+
+        return getattr(vec_env, name)
+    raise AttributeError(f"module 'envs' has no attribute {name!r}")
+
+
 __all__ = [
     "ENV_IDS",
     "CartPoleModel",
     "ContinuousCartPoleEnv",
+    "CopyStreams",
     "LQG1DEnv",
     "LQG1DModel",
     "LQREnv",
@@ -36,6 +58,8 @@ __all__ = [
     "MinigolfEnv",
     "MinigolfModel",
     "MisTransferEnv",
+    "MisTransferVecEnv",
     "TransitionModel",
+    "make_vec_env",
     "register_envs",
 ]

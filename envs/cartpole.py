@@ -36,6 +36,7 @@ from envs.common import (
     fill_rect,
     to_pixel,
 )
+from envs.streams import RandomSource
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 # Positions are deterministic; the tolerance only absorbs round-off (float32 storage: ~1e-7 relative).
@@ -130,7 +131,7 @@ class CartPoleModel(TransitionModel):
     def mean(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         return self.deterministic_next(obs, actions)
 
-    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: RandomSource) -> np.ndarray:
         f = self.deterministic_next(obs, actions)
         noise = rng.standard_normal((f.shape[0], 2)) * self.noise_std
         f[:, [1, 3]] += noise
@@ -184,8 +185,8 @@ class ContinuousCartPoleEnv(MisTransferEnv):
         s2 = as_batch("next_obs", next_obs, 4)
         return (np.abs(s2[:, 0]) > X_THRESHOLD) | (np.abs(s2[:, 2]) > THETA_THRESHOLD)
 
-    def _initial_state(self) -> np.ndarray:
-        return self.np_random.uniform(-0.05, 0.05, size=(4,)).astype(np.float64)
+    def initial_states(self, n: int, rng: RandomSource) -> np.ndarray:
+        return rng.uniform(-0.05, 0.05, size=(n, 4))
 
     def _render_frame(self, state: np.ndarray) -> np.ndarray:
         # Schematic: track, cart box, pole (drawn with the task's length), the ±2.4 failure limits.

@@ -3,7 +3,8 @@
 - validation helpers that turn bad task parameters into ``ValueError`` naming the parameter,
 - :class:`TransitionModel`, the base class of the exact, vectorised, picklable transition models,
 - :class:`MisTransferEnv`, the gymnasium base class whose ``step`` samples from its own transition model
-  (so ``step`` and ``transition_model.sample`` can never diverge),
+  (so ``step`` and ``transition_model.sample`` can never diverge, and the batched envs of :mod:`envs.vec_env`
+  reuse exactly these pieces),
 - tiny numpy drawing helpers for the schematic ``rgb_array`` renderings.
 """
 
@@ -15,6 +16,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+from envs.streams import RandomSource
 
 # --------------------------------------------------------------------------------------------------------------
 # Validation
@@ -136,13 +139,16 @@ class TransitionModel(abc.ABC):
         """
 
     @abc.abstractmethod
-    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: RandomSource) -> np.ndarray:
         """
-        Draw next states; ``env.step`` uses exactly this method.
+        Draw next states; ``env.step`` and the batched envs use exactly this method.
+
+        Row ``k`` of every draw must be taken from row ``k`` of ``rng`` in order (``rng.standard_normal((N, ...))``,
+        ``rng.random(N)``, ...), so that a :class:`~envs.streams.CopyStreams` gives each row its own stream.
 
         :param obs: ``(N, obs_dim)`` states
         :param actions: ``(N, act_dim)`` unclipped actions
-        :param rng: numpy random generator
+        :param rng: numpy random generator, or one generator per row
         :return: ``(N, obs_dim)``
         """
 
@@ -176,7 +182,7 @@ class MisTransferEnv(gym.Env[np.ndarray, np.ndarray]):
     Base class of the ``mistransfer/*`` envs.
 
     Subclasses set ``observation_space``, ``action_space``, ``transition_model`` and ``_task`` in ``__init__``
-    and implement :meth:`reward_fn`, :meth:`is_terminal`, :meth:`_initial_state` and :meth:`_render_frame`.
+    and implement :meth:`reward_fn`, :meth:`is_terminal`, :meth:`initial_states` and :meth:`_render_frame`.
     ``step`` draws ``s'`` from ``transition_model.sample`` with ``self.np_random``, scores it with
     ``reward_fn`` and terminates with ``is_terminal``; truncation is left to the registered ``TimeLimit``.
 
@@ -248,8 +254,29 @@ class MisTransferEnv(gym.Env[np.ndarray, np.ndarray]):
         """
 
     @abc.abstractmethod
+    def initial_states(self, n: int, rng: RandomSource) -> np.ndarray:
+        """
+        Draw initial states (vectorised; ``reset`` draws one row with ``self.np_random``).
+
+        :param n: number of states
+        :param rng: numpy random generator, or one generator per row (row ``k`` drawn from row ``k`` only)
+        :return: ``(n, obs_dim)`` float64
+        """
+
     def _initial_state(self) -> np.ndarray:
         """:return: a float64 initial state drawn with ``self.np_random``."""
+        return self.initial_states(1, self.np_random)[0]
+
+    def check_initial_state(self, value: Any) -> np.ndarray:
+        """
+        :param value: a start state given as ``options["initial_state"]``
+        :return: it as a float64 array of the observation shape
+        :raises ValueError: if it is outside the observation space
+        """
+        state = np.array(value, dtype=np.float64).reshape(self.observation_space.shape)
+        if not self.observation_space.contains(state):
+            raise ValueError(f"options['initial_state'] {state} is outside the observation space")
+        return state
 
     @abc.abstractmethod
     def _render_frame(self, state: np.ndarray) -> np.ndarray:
@@ -269,9 +296,7 @@ class MisTransferEnv(gym.Env[np.ndarray, np.ndarray]):
         """
         super().reset(seed=seed)
         if options is not None and options.get("initial_state") is not None:
-            state = np.array(options["initial_state"], dtype=np.float64).reshape(self.observation_space.shape)
-            if not self.observation_space.contains(state):
-                raise ValueError(f"options['initial_state'] {state} is outside the observation space")
+            state = self.check_initial_state(options["initial_state"])
         else:
             state = self._initial_state()
         self._state = state

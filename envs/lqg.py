@@ -26,6 +26,7 @@ from envs.common import (
     fill_rect,
     to_pixel,
 )
+from envs.streams import RandomSource
 
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 # Observations at the state bound are the clipped outcomes (an atom); float64 round-off is tolerated.
@@ -95,7 +96,11 @@ class LQRModel(TransitionModel):
         :return: ``(N, n)``
         """
         s, a, _ = self._check(obs, actions)
-        return s @ self._A.T + self.clip_action(a) @ self._B.T
+        # Elementwise products and one reduction per row rather than BLAS products, whose rounding depends on the
+        # batch size: a batched step then equals the single env's step bit for bit.
+        state_part = (s[:, None, :] * self._A).sum(axis=2)
+        action_part = (self.clip_action(a)[:, None, :] * self._B).sum(axis=2)
+        return state_part + action_part
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         if self.noise_std == 0.0:
@@ -126,7 +131,7 @@ class LQRModel(TransitionModel):
         # E[clip(X)] = m P(X > m) - m P(X < -m) + int_{-m}^{m} x dN(mu, sd²)
         return m * ndtr(-hi) - m * ndtr(lo) + mu * (ndtr(hi) - ndtr(lo)) + sd * (pdf_lo - pdf_hi)
 
-    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: RandomSource) -> np.ndarray:
         mu = self.unclipped_mean(obs, actions)
         eps = rng.standard_normal(mu.shape) * self.noise_std
         return np.clip(mu + eps, -self.max_state, self.max_state)
@@ -248,9 +253,9 @@ class LQREnv(MisTransferEnv):
     def is_terminal(self, next_obs: np.ndarray) -> np.ndarray:
         return np.zeros(as_batch("next_obs", next_obs, self.transition_model.obs_dim).shape[0], dtype=bool)
 
-    def _initial_state(self) -> np.ndarray:
+    def initial_states(self, n: int, rng: RandomSource) -> np.ndarray:
         b = self.initial_state_bound
-        return self.np_random.uniform(-b, b, size=self.observation_space.shape).astype(np.float64)
+        return rng.uniform(-b, b, size=(n, self.transition_model.obs_dim))
 
     def _render_frame(self, state: np.ndarray) -> np.ndarray:
         # Schematic: one horizontal axis per state component, a dot for its value, a tick at 0.

@@ -29,6 +29,7 @@ from envs.common import (
     fill_rect,
     to_pixel,
 )
+from envs.streams import RandomSource
 
 GRAVITY = 9.81
 BALL_RADIUS = 0.02135
@@ -106,7 +107,7 @@ class MinigolfModel(TransitionModel):
         s, a, _ = self._check(obs, actions)
         return s - (self._roll_scale(a) * (1.0 + self.truncated_noise_variance()))[:, None]
 
-    def sample_noise(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_noise(self, n: int, rng: RandomSource) -> np.ndarray:
         """
         Exact draws of ``ε ~ N(0, sigma²)`` truncated to ``[-1, 1]`` by inverting the CDF.
 
@@ -123,7 +124,7 @@ class MinigolfModel(TransitionModel):
         eps = -self.noise_std * ndtri(lo + (0.5 - half) * (1.0 - 2.0 * lo))
         return np.clip(np.where(u >= 0.5, eps, -eps), -1.0, 1.0)
 
-    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: RandomSource) -> np.ndarray:
         s, a, _ = self._check(obs, actions)
         eps = self.sample_noise(s.shape[0], rng)
         return s - (self._roll_scale(a) * (1.0 + eps) ** 2)[:, None]
@@ -189,8 +190,8 @@ class MinigolfEnv(MisTransferEnv):
     def is_terminal(self, next_obs: np.ndarray) -> np.ndarray:
         return as_batch("next_obs", next_obs, 1)[:, 0] <= 0.0
 
-    def _initial_state(self) -> np.ndarray:
-        return self.np_random.uniform(0.0, MAX_DISTANCE, size=(1,)).astype(np.float64)
+    def initial_states(self, n: int, rng: RandomSource) -> np.ndarray:
+        return rng.uniform(0.0, MAX_DISTANCE, size=(n, 1))
 
     def _render_frame(self, state: np.ndarray) -> np.ndarray:
         # Schematic: green, hole at x = 0 near the left edge, ball at x (past-the-hole positions pinned left).

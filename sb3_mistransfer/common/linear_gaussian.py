@@ -8,7 +8,7 @@ torch.
 """
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -173,6 +173,42 @@ class LinearGaussianFamily:
         :return: unclipped actions ``(..., action_dim)``
         """
         mean = self.mean(theta, obs)
+        return mean + np.exp(self.log_std) * rng.standard_normal(mean.shape)
+
+    def sampler(self, theta: np.ndarray) -> Callable[[np.ndarray, np.random.Generator], np.ndarray]:
+        """
+        :meth:`sample` at fixed parameters, for rollouts: the gain, the std and the feature map are resolved once,
+        and identity features are the observations themselves. Same arithmetic and the same draws as
+        :meth:`sample`, so the actions are identical.
+
+        :param theta: flat mean parameters
+        :return: ``sample(obs (..., obs_dim), rng) -> unclipped actions (..., action_dim)``
+        """
+        gain_t = self._gain(theta).T
+        std = np.exp(self.log_std)
+        fm = self.feature_map
+        features = None if (fm.features == "identity" and not fm.bias and fm.scale == 1.0) else fm
+
+        def sample(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+            mean = (obs if features is None else features(obs)) @ gain_t
+            return mean + std * rng.standard_normal(mean.shape)
+
+        return sample
+
+    def sample_per_row(self, thetas: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """
+        One action per row, each under its own parameters (a batch of episodes of several behaviour policies).
+
+        :param thetas: ``(N, n_mean_params)`` flat mean parameters of each row
+        :param obs: ``(N, obs_dim)``
+        :param rng: numpy random generator (one ``(N, action_dim)`` standard-normal draw)
+        :return: unclipped actions ``(N, action_dim)``
+        """
+        thetas = np.asarray(thetas, dtype=np.float64)
+        if thetas.ndim != 2 or thetas.shape[1] != self.n_mean_params:
+            raise ValueError(f"thetas must have shape (N, {self.n_mean_params}), got {thetas.shape}")
+        gains = thetas.reshape(thetas.shape[0], self.action_dim, self.feature_map.n_features)
+        mean = np.einsum("nf,naf->na", self.feature_map(obs), gains)
         return mean + np.exp(self.log_std) * rng.standard_normal(mean.shape)
 
     def density_kwargs(self) -> dict[str, Any]:

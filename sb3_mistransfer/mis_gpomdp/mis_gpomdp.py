@@ -15,6 +15,7 @@ from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
+from sb3_mistransfer.common.lean_vec_env import wrap_env
 from sb3_mistransfer.common.seeding import RunSeeds
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
@@ -284,6 +285,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
     def _resolve_model(self, component: Component) -> TransitionModel:
         return make_task_model(component.env_id, component.task)
 
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        # A single env gets SB3's Monitor + one-env VecEnv, without DummyVecEnv's per-step deep copies.
+        return OnPolicyAlgorithm._wrap_env(wrap_env(env, verbose, monitor_wrapper), verbose, monitor_wrapper)
+
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """
         Set a new target env (same spaces). When its task differs, the buffer is rebuilt for the new target: every
@@ -408,17 +414,21 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if self._mid_episode is None or self._mid_episode.any():
             self._last_obs = env.reset()  # type: ignore[assignment]
             self._last_episode_starts = np.ones((n_envs,), dtype=bool)
-        family, theta = self.policy.density_family(), self.policy.get_params()
+        # Everything fixed during the batch is resolved once: the per-step work is one policy draw, one clip, the
+        # env step, the callback and a few array writes (all n_envs sub-envs at once).
+        sample_actions = self.policy.density_family().sampler(self.policy.get_params())
+        action_rng = self._action_rng
         low, high = self.action_space.low, self.action_space.high  # type: ignore[attr-defined]
-        action_shape = self.action_space.shape
+        step_shape = (n_envs, *self.action_space.shape)  # type: ignore[misc]
         buffer = self.trajectory_buffer
         recorder = EpisodeRecorder(episode_quotas(n_episodes, n_envs), buffer.horizon, buffer.obs_dim, buffer.action_dim)
         callback.on_rollout_start()
         obs = np.asarray(self._last_obs, dtype=np.float64).reshape(n_envs, -1)
         while not recorder.complete:
-            actions = family.sample(theta, obs, self._action_rng)
-            clipped_actions = np.clip(actions, low, high)
-            new_obs, rewards, dones, infos = env.step(clipped_actions.reshape((n_envs, *action_shape)))  # type: ignore[misc]
+            actions = sample_actions(obs, action_rng)
+            # The env sees the clipped action; the buffer keeps the sampled one (its density is over it).
+            clipped_actions = np.minimum(np.maximum(actions, low), high)
+            new_obs, rewards, dones, infos = env.step(clipped_actions.reshape(step_shape))
             self.num_timesteps += n_envs
             self._mid_episode = ~np.asarray(dones, dtype=bool)
             callback.update_locals(locals())
@@ -426,7 +436,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
                 self._last_obs = new_obs  # type: ignore[assignment]
                 return False
             flat_new = np.asarray(new_obs, dtype=np.float64).reshape(n_envs, -1)
-            finished_infos = recorder.record(obs, actions, np.asarray(rewards, dtype=np.float64), flat_new, dones, infos)
+            finished_infos = recorder.record(obs, actions, rewards, flat_new, dones, infos)
             if finished_infos:
                 self._update_info_buffer(finished_infos, np.ones(len(finished_infos), dtype=bool))
             obs = flat_new

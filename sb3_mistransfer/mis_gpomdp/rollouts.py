@@ -46,10 +46,26 @@ class EpisodeRecorder:
         self._counted = np.zeros(n_envs, dtype=np.int64)
         self._steps = np.zeros(n_envs, dtype=np.int64)
         self._skipping = np.zeros(n_envs, dtype=bool)
+        # Kept up to date at episode ends only, so that an ordinary step costs a few array writes.
+        self._rows = self._offsets.copy()
+        self._complete = False
+        self._longest = 0  # steps recorded so far in the longest current episode
+        self._update_recording()
+        # One sub-env (the common SB3 case): the same bookkeeping on Python ints, a fraction of the array cost.
+        self._single = n_envs == 1
+        self._row = self._step = self._done_episodes = 0
+        self._skip = False
+
+    def _update_recording(self) -> None:
+        """The sub-envs whose steps are recorded: quota not reached and not skipping the rest of a cut episode."""
+        recording = (self._counted < self.quotas) & ~self._skipping
+        self._envs = np.flatnonzero(recording)
+        self._all_recording = bool(recording.all())
+        self._complete = bool(np.all(self._counted >= self.quotas))
 
     @property
     def complete(self) -> bool:
-        return bool(np.all(self._counted >= self.quotas))
+        return self._complete
 
     def record(
         self,
@@ -71,32 +87,84 @@ class EpisodeRecorder:
         :param infos: the step's infos (``terminal_observation`` and ``TimeLimit.truncated`` are read)
         :return: the infos of the recorded episodes that ended at this step (for the Monitor statistics)
         """
+        if self._single:
+            return self._record_single(obs, actions, rewards, new_obs, bool(dones[0]), infos[0])
         dones = np.asarray(dones, dtype=bool)
-        active = (self._counted < self.quotas) & ~self._skipping
-        self._skipping &= ~dones
-        envs = np.flatnonzero(active)
-        if envs.size == 0:
-            return []
-        rows, steps = self._offsets[envs] + self._counted[envs], self._steps[envs]
-        next_obs = new_obs[envs].copy()
-        for k in np.flatnonzero(dones[envs]):
-            next_obs[k] = np.asarray(infos[envs[k]]["terminal_observation"], dtype=np.float64).reshape(-1)
-        self.observations[rows, steps] = obs[envs]
-        self.actions[rows, steps] = actions[envs]
-        self.rewards[rows, steps] = rewards[envs]
-        self.next_observations[rows, steps] = next_obs
-        self._steps[envs] += 1
-        cut = (self._steps[envs] >= self.horizon) & ~dones[envs]
         finished: list[dict[str, Any]] = []
-        for k in np.flatnonzero(dones[envs] | cut):
-            i, row = envs[k], rows[k]
-            truncated = bool(infos[i].get("TimeLimit.truncated", False)) or bool(cut[k])
-            self.lengths[row] = self._steps[i]
+        envs: slice | np.ndarray = slice(None) if self._all_recording else self._envs
+        if self._all_recording or self._envs.size:
+            steps = self._steps[envs]
+            rows = self._rows[envs]
+            self.observations[rows, steps] = obs[envs]
+            self.actions[rows, steps] = actions[envs]
+            self.rewards[rows, steps] = rewards[envs]
+            self.next_observations[rows, steps] = new_obs[envs]
+            self._steps[envs] += 1
+            self._longest += 1
+            if self._longest >= self.horizon or dones[envs].any():
+                finished = self._end_episodes(np.arange(self.quotas.shape[0])[envs], dones, infos)
+        if self._skipping.any():
+            # A sub-env whose episode was cut at the horizon ignores the rest of it; it records again from its next one.
+            skipping = self._skipping & ~dones
+            if (skipping != self._skipping).any():
+                self._skipping = skipping
+                self._update_recording()
+        return finished
+
+    def _end_episodes(self, env_ids: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Close the recorded episodes that ended or reached the horizon at this step."""
+        finished: list[dict[str, Any]] = []
+        cuts = []
+        for i in env_ids:
+            done, cut = bool(dones[i]), bool(self._steps[i] >= self.horizon and not dones[i])
+            if not (done or cut):
+                continue
+            row, length = self._rows[i], self._steps[i]
+            if done:
+                terminal = np.asarray(infos[i]["terminal_observation"], dtype=np.float64).reshape(-1)
+                self.next_observations[row, length - 1] = terminal
+                finished.append(infos[i])
+            truncated = bool(infos[i].get("TimeLimit.truncated", False)) or cut
+            self.lengths[row] = length
             self.truncated[row] = truncated
-            self.terminated[row] = bool(dones[i]) and not truncated
+            self.terminated[row] = done and not truncated
             self._counted[i] += 1
             self._steps[i] = 0
-            self._skipping[i] = bool(cut[k])
-            if dones[i]:
-                finished.append(infos[i])
+            self._rows[i] = self._offsets[i] + self._counted[i]
+            if cut:
+                cuts.append(i)
+        # Cut episodes go on in their sub-env: skip their remaining steps (set after this step's own dones were read).
+        self._skipping[cuts] = True
+        self._update_recording()
+        self._longest = int(self._steps[self._envs].max()) if self._envs.size else 0
         return finished
+
+    def _record_single(
+        self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, new_obs: np.ndarray, done: bool, info: dict[str, Any]
+    ) -> list[dict[str, Any]]:
+        """:meth:`record` for one sub-env (same rules as the array path)."""
+        if self._skip:
+            self._skip = not done
+            return []
+        if self._complete:
+            return []
+        row, step = self._row, self._step
+        self.observations[row, step] = obs[0]
+        self.actions[row, step] = actions[0]
+        self.rewards[row, step] = rewards[0]
+        self.next_observations[row, step] = new_obs[0]
+        step += 1
+        cut = step >= self.horizon and not done
+        if not (done or cut):
+            self._step = step
+            return []
+        if done:
+            self.next_observations[row, step - 1] = np.asarray(info["terminal_observation"], dtype=np.float64).reshape(-1)
+        truncated = bool(info.get("TimeLimit.truncated", False)) or cut
+        self.lengths[row] = step
+        self.truncated[row] = truncated
+        self.terminated[row] = done and not truncated
+        self._done_episodes += 1
+        self._row, self._step, self._skip = row + 1, 0, cut
+        self._complete = self._done_episodes >= int(self.quotas[0])
+        return [info] if done else []

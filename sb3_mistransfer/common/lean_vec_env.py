@@ -4,6 +4,7 @@ import copy
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.type_aliases import GymEnv
@@ -50,19 +51,20 @@ class LeanDummyVecEnv(DummyVecEnv):
         return super()._obs_from_buf()
 
 
-def wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> GymEnv:
+def wrap_env(env: GymEnv | str, verbose: int = 0, monitor_wrapper: bool = True) -> GymEnv:
     """
     What ``BaseAlgorithm._wrap_env`` does to a single env (``Monitor``, then a one-env VecEnv), with
-    :class:`LeanDummyVecEnv` in place of ``DummyVecEnv``; VecEnvs are returned unchanged.
+    :class:`LeanDummyVecEnv` in place of ``DummyVecEnv``; VecEnvs are returned unchanged. An env id is made as the
+    constructor makes it (``BaseAlgorithm.load(path, env=<id>)`` passes ids here).
 
-    :param env: a gymnasium env or a VecEnv
+    :param env: a gymnasium env, its id, or a VecEnv
     :param verbose: print the wrappers used
     :param monitor_wrapper: add a ``Monitor`` unless the env already has one
     :return: a VecEnv
     """
     if isinstance(env, VecEnv):
         return env
-    single = _patch_env(env)
+    single = _patch_env(maybe_make_env(env, verbose))
     if monitor_wrapper and not is_wrapped(single, Monitor):
         if verbose >= 1:
             print("Wrapping the env with a `Monitor` wrapper")

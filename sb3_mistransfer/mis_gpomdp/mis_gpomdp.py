@@ -286,7 +286,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         return make_task_model(component.env_id, component.task)
 
     @staticmethod
-    def _wrap_env(env: GymEnv | str, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:  # type: ignore[override]
+    def _wrap_env(env: GymEnv | str, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
         # A single env gets SB3's Monitor + one-env VecEnv, without DummyVecEnv's per-step deep copies.
         return OnPolicyAlgorithm._wrap_env(wrap_env(env, verbose, monitor_wrapper), verbose, monitor_wrapper)
 

@@ -418,7 +418,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         # env step, the callback and a few array writes (all n_envs sub-envs at once).
         sample_actions = self.policy.density_family().sampler(self.policy.get_params())
         action_rng = self._action_rng
-        low, high = self.action_space.low, self.action_space.high  # type: ignore[attr-defined]
+        low = np.asarray(self.action_space.low, dtype=np.float64)  # type: ignore[attr-defined]
+        high = np.asarray(self.action_space.high, dtype=np.float64)  # type: ignore[attr-defined]
         step_shape = (n_envs, *self.action_space.shape)  # type: ignore[misc]
         buffer = self.trajectory_buffer
         recorder = EpisodeRecorder(episode_quotas(n_episodes, n_envs), buffer.horizon, buffer.obs_dim, buffer.action_dim)

@@ -20,7 +20,8 @@ CARTPOLE_GAINS = "sources.policy_params:[[0.05, 0.25, 1.5, 0.5], [0.1, 0.5, 3.0,
 LQG_EVAL = ["--eval-freq", "100", "--n-eval-envs", "2", "--eval-episodes", "2"]
 #: name -> (algo, env, steps, extra flags); every run also gets --num-threads 1 and -f logs unless it sets -f
 TRAIN_RUNS: dict[str, tuple[str, str, int, list[str]]] = {
-    "mis_gpomdp-lqg": ("mis_gpomdp", LQG, 300, ["--seed", "3", *LQG_EVAL, "-tb", "tb", "-params", *SMALL_SOURCES]),
+    # two batches of at most ess_min = 20 episodes of 20 steps: at least two updates whatever the sources' ESS
+    "mis_gpomdp-lqg": ("mis_gpomdp", LQG, 800, ["--seed", "3", *LQG_EVAL, "-tb", "tb", "-params", *SMALL_SOURCES]),
     "mis_gpomdp-cartpole": (
         "mis_gpomdp",
         CARTPOLE,

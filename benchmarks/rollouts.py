@@ -10,8 +10,9 @@ Benchmark: the cost of simulation around the estimators, against a bare Python l
    5 tasks x 10 policies x 40 episodes; and against collect_dataset's own per-episode loop (the one used for envs
    without a batched version, and before batched simulation existed).
 
-Every time is the minimum over ``--repeats`` interleaved runs (the machine is shared; ratios are taken within one
-run). Run from the repository root:
+Each variant runs once per round, ``--repeats`` rounds; times are the minimum over rounds and ratios the median
+over rounds of the ratio within a round (the machine is shared: a load burst slows every variant of a round).
+Run from the repository root:
 
     python benchmarks/rollouts.py                        # this checkout
     python benchmarks/rollouts.py --root ../other-tree   # another checkout (variants it lacks are skipped)
@@ -29,7 +30,7 @@ from typing import Any
 def _parse() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", default=str(Path(__file__).resolve().parents[1]), help="checkout to benchmark")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads (set before numpy is imported)")
     return parser.parse_args()
 
@@ -54,13 +55,18 @@ MINIGOLF_POLICY = {"features": "polynomial", "degree": 3, "scale": 20.0, "bias":
 HAS_BATCHED = hasattr(dataset_module, "batching_problem")
 
 
-def best_of(functions: dict[str, Callable[[], float]], repeats: int) -> dict[str, float]:
-    """Minimum time of each function over ``repeats`` interleaved rounds."""
+def interleaved(functions: dict[str, Callable[[], float]], repeats: int) -> dict[str, list[float]]:
+    """Times of every function in ``repeats`` rounds, one call of each per round (so load bursts hit all alike)."""
     times: dict[str, list[float]] = {name: [] for name in functions}
     for _ in range(repeats):
         for name, function in functions.items():
             times[name].append(function())
-    return {name: min(values) for name, values in times.items()}
+    return times
+
+
+def paired_ratio(times: dict[str, list[float]], name: str, reference: str) -> float:
+    """Median over rounds of ``name``'s time over ``reference``'s time in the same round."""
+    return float(np.median(np.array(times[name]) / np.array(times[reference])))
 
 
 # -- bare loops -----------------------------------------------------------------------------------------------------
@@ -97,13 +103,31 @@ def bare_loop(env_id: str, tasks: list[dict[str, Any]], gains: list[list[float]]
 # -- 1. learn() ----------------------------------------------------------------------------------------------------
 
 
-def learn_time(env: Any) -> float:
+def learn_time(env: Any, split: dict[str, float] | None = None) -> float:
+    """
+    :param env: the target env
+    :param split: if given, filled with the time spent in ``train()`` and in storing the batches
+    :return: the wall time of ``learn()``
+    """
     model = MISGPOMDP("LinearPolicy", env, estimator="GPOMDP", batch_episodes=10, seed=0, policy_kwargs={"theta_init": [-0.3]})
+    if split is not None:
+        for name in ("train", "_add_batch"):
+            setattr(model, name, _timed(getattr(model, name), split, name))
     start = time.perf_counter()
     model.learn(10_000)
     elapsed = time.perf_counter() - start
     assert model.num_timesteps == 10_000 and model._n_updates == 50
     return elapsed
+
+
+def _timed(method: Callable, totals: dict[str, float], name: str) -> Callable:
+    def timed(*args: Any) -> Any:
+        start = time.perf_counter()
+        result = method(*args)
+        totals[name] = totals.get(name, 0.0) + time.perf_counter() - start
+        return result
+
+    return timed
 
 
 def benchmark_learn(repeats: int) -> dict[str, float]:
@@ -114,12 +138,18 @@ def benchmark_learn(repeats: int) -> dict[str, float]:
     if hasattr(envs, "make_vec_env"):
         variants["learn(make_vec_env, 1 copy)"] = lambda: learn_time(envs.make_vec_env(LQG))
         variants["learn(make_vec_env, 10 copies)"] = lambda: learn_time(envs.make_vec_env(LQG, n_envs=10))
-    times = best_of(variants, repeats)
-    bare = times["bare env.step loop"]
+    times = interleaved(variants, repeats)
     print("\n1. learn(): GPOMDP, batches of 10, 500 LQG episodes (10 000 steps)")
-    for name, seconds in times.items():
-        print(f"   {name:<34} {seconds:7.3f} s   {seconds / bare:5.2f}x the bare loop")
-    return {name: seconds / bare for name, seconds in times.items()}
+    ratios = {name: paired_ratio(times, name, "bare env.step loop") for name in times}
+    for name, values in times.items():
+        print(f"   {name:<34} {min(values):7.3f} s   {ratios[name]:5.2f}x the bare loop")
+    split: dict[str, float] = {}
+    total = learn_time(LQG, split)
+    print(
+        f"   of one learn(env id) run ({total:.3f} s): train() {split['train']:.3f} s, storing the 50 batches "
+        f"{split['_add_batch']:.3f} s, simulation and recording {total - split['train'] - split['_add_batch']:.3f} s"
+    )
+    return ratios
 
 
 # -- 2. collect_dataset ----------------------------------------------------------------------------------------------
@@ -173,12 +203,12 @@ def benchmark_collect(repeats: int) -> dict[str, float]:
         }
         if HAS_BATCHED:
             variants["per-episode"] = lambda: collect_time(env_id, tasks, gains, episodes, policy_kwargs, per_episode=True)  # noqa: B023
-        times = best_of(variants, repeats)
-        speedups[name] = times["bare"] / times["collect"]
-        line = f"   {name:<32} bare loop {times['bare']:6.3f} s   collect_dataset {times['collect']:6.3f} s   "
+        times = interleaved(variants, repeats)
+        speedups[name] = 1.0 / paired_ratio(times, "collect", "bare")
+        line = f"   {name:<32} bare loop {min(times['bare']):6.3f} s   collect_dataset {min(times['collect']):6.3f} s   "
         line += f"{speedups[name]:6.1f}x faster than the bare loop"
         if "per-episode" in times:
-            line += f", {times['per-episode'] / times['collect']:5.1f}x faster than its per-episode loop"
+            line += f", {paired_ratio(times, 'per-episode', 'collect'):5.1f}x faster than its per-episode loop"
         print(line)
     return speedups
 
@@ -194,9 +224,8 @@ def main() -> None:
         line += f" ({ratios['learn(make_vec_env, 1 copy)']:.2f}x with make_vec_env)"
     print(f"{line}  -> {'met' if single <= 1.3 else 'NOT met'}")
     for name, speedup in speedups.items():
-        print(
-            f"   collect_dataset >= 5x faster than the bare loop, {name}: {speedup:.1f}x -> {'met' if speedup >= 5 else 'NOT met'}"
-        )
+        verdict = "met" if speedup >= 5 else "NOT met"
+        print(f"   collect_dataset >= 5x faster than the bare loop, {name}: {speedup:.1f}x -> {verdict}")
 
 
 if __name__ == "__main__":

@@ -131,9 +131,15 @@ def _timed(method: Callable, totals: dict[str, float], name: str) -> Callable:
 
 
 def benchmark_learn(repeats: int) -> dict[str, float]:
+    splits: list[dict[str, float]] = []
+
+    def learn_with_split() -> float:
+        splits.append({})
+        return learn_time(LQG, splits[-1])
+
     variants: dict[str, Callable[[], float]] = {
         "bare env.step loop": lambda: bare_loop(LQG, [{}], [[-0.3]], 500, identity),
-        "learn(env id)": lambda: learn_time(LQG),
+        "learn(env id)": learn_with_split,
     }
     if hasattr(envs, "make_vec_env"):
         variants["learn(make_vec_env, 1 copy)"] = lambda: learn_time(envs.make_vec_env(LQG))
@@ -143,12 +149,16 @@ def benchmark_learn(repeats: int) -> dict[str, float]:
     ratios = {name: paired_ratio(times, name, "bare env.step loop") for name in times}
     for name, values in times.items():
         print(f"   {name:<34} {min(values):7.3f} s   {ratios[name]:5.2f}x the bare loop")
-    split: dict[str, float] = {}
-    total = learn_time(LQG, split)
+    # learn(env id) = train() + storing the batches + the rest (simulation, recording, callbacks, logging), per round
+    bare_times, learn_times = np.array(times["bare env.step loop"]), np.array(times["learn(env id)"])
+    train = np.array([split["train"] for split in splits]) / bare_times
+    storing = np.array([split["_add_batch"] for split in splits]) / bare_times
+    rest = learn_times / bare_times - train - storing
     print(
-        f"   of one learn(env id) run ({total:.3f} s): train() {split['train']:.3f} s, storing the 50 batches "
-        f"{split['_add_batch']:.3f} s, simulation and recording {total - split['train'] - split['_add_batch']:.3f} s"
+        f"   learn(env id) = {np.median(train):.2f}x in train() + {np.median(storing):.2f}x storing the 50 batches "
+        f"+ {np.median(rest):.2f}x simulating, recording, callbacks and logs (medians over rounds)"
     )
+    ratios["rollouts only (env id)"] = float(np.median(rest))
     return ratios
 
 
@@ -223,6 +233,9 @@ def main() -> None:
     if "learn(make_vec_env, 1 copy)" in ratios:
         line += f" ({ratios['learn(make_vec_env, 1 copy)']:.2f}x with make_vec_env)"
     print(f"{line}  -> {'met' if single <= 1.3 else 'NOT met'}")
+    rollouts = ratios["rollouts only (env id)"]
+    verdict = "met" if rollouts <= 1.3 else "NOT met"
+    print(f"   the rollouts alone (learn() without train() and storing): {rollouts:.2f}x -> {verdict}")
     for name, speedup in speedups.items():
         verdict = "met" if speedup >= 5 else "NOT met"
         print(f"   collect_dataset >= 5x faster than the bare loop, {name}: {speedup:.1f}x -> {verdict}")

@@ -90,6 +90,7 @@ class EpisodeRecorder:
         if self._single:
             return self._record_single(obs, actions, rewards, new_obs, bool(dones[0]), infos[0])
         dones = np.asarray(dones, dtype=bool)
+        rewards = np.asarray(rewards, dtype=np.float64)
         finished: list[dict[str, Any]] = []
         envs: slice | np.ndarray = slice(None) if self._all_recording else self._envs
         if self._all_recording or self._envs.size:

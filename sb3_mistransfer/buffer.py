@@ -20,7 +20,7 @@ import numpy as np
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
-from sb3_mistransfer.common.trajectory_storage import RewardFn, TrajectoryStorage
+from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, RewardFn, TrajectoryStorage
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import log_balance_weights
 from sb3_mistransfer.models.base import TransitionModel
@@ -95,17 +95,35 @@ class TrajectoryBuffer(TrajectoryStorage):
 
     # -- adding data --------------------------------------------------------------------------------------------
 
-    def add_dataset(self, dataset: TrajectoryDataset) -> None:
+    def add_dataset(self, dataset: TrajectoryDataset, strict: bool = False) -> None:
         """
         Add every component of a dataset (in order).
 
+        Each component's actions are tested against its recorded behaviour policy (a chi-square test of the
+        standardised residuals at false-alarm rate 1e-6 per component, see
+        :mod:`sb3_mistransfer.common.behaviour_check`) before anything is added: a mismatch gives a
+        ``BehaviourPolicyMismatchWarning`` naming the component, or a ``ValueError`` with ``strict=True`` (then
+        nothing of the dataset is added).
+
         :param dataset: trajectories whose spaces match the buffer's; horizons longer than the buffer's are cut,
             shorter ones are refused (their missing steps would bias every estimate)
+        :param strict: refuse (rather than warn about) components whose behaviour policy does not explain the actions
         """
         if (dataset.obs_dim, dataset.action_dim) != (self.obs_dim, self.action_dim):
             raise ValueError(
                 f"dataset spaces (obs_dim {dataset.obs_dim}, action_dim {dataset.action_dim}) differ from the target's "
                 f"(obs_dim {self.obs_dim}, action_dim {self.action_dim})"
+            )
+        names = [f"{meta.origin} component {j} ({meta.env_id} {meta.task})" for j, meta in enumerate(dataset.components)]
+        for j, meta in enumerate(dataset.components):
+            rows = dataset.rows(j)
+            self.check_behaviour(
+                meta,
+                dataset.observations[rows],
+                dataset.actions[rows],
+                dataset.mask[rows],
+                "error" if strict else "warn",
+                names[j],
             )
         for j, meta in enumerate(dataset.components):
             rows = dataset.rows(j)
@@ -129,6 +147,7 @@ class TrajectoryBuffer(TrajectoryStorage):
                 dataset.lengths[rows],
                 dataset.terminated[rows],
                 dataset.truncated[rows],
+                name=names[j],
             )
 
     def add_component(
@@ -141,15 +160,31 @@ class TrajectoryBuffer(TrajectoryStorage):
         lengths: np.ndarray,
         terminated: np.ndarray,
         truncated: np.ndarray,
+        behaviour_check: BehaviourCheck = "off",
+        name: str | None = None,
     ) -> int:
         """
         Append one component with its ``n_j`` trajectories and update every cache incrementally.
 
         Everything is validated and computed before the buffer changes, so a refused component leaves it intact.
 
+        :param behaviour_check: "off" (default, for batches the learner sampled itself), "warn" or "error" when the
+            recorded behaviour policy does not explain the actions (see :meth:`TrajectoryStorage.prepare`)
+        :param name: how messages name the component
         :return: the new component's index
         """
-        prepared = self.prepare(meta, observations, actions, rewards, next_observations, lengths, terminated, truncated)
+        prepared = self.prepare(
+            meta,
+            observations,
+            actions,
+            rewards,
+            next_observations,
+            lengths,
+            terminated,
+            truncated,
+            behaviour_check=behaviour_check,
+            name=name,
+        )
         densities = None if self.mixture is None else self.mixture.prepare(prepared)
         record = self.commit(prepared)
         if self.mixture is not None:

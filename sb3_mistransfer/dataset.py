@@ -9,9 +9,11 @@ Files are compressed ``.npz`` archives with the arrays and a JSON metadata strin
 file is written to a temporary name and renamed, so a failing save never leaves a corrupt dataset behind.
 """
 
+import errno
 import json
 import math
 import os
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +29,12 @@ FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
 FORMAT_VERSION = 1
 ORIGINS = ("source", "target")
 _ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "lengths", "terminated", "truncated", "component")
+#: what a dataset file is, for the messages of :meth:`TrajectoryDataset.load`
+FILE_DESCRIPTION = (
+    "a TrajectoryDataset file is the .npz archive (a zip of numpy arrays: observations, actions, rewards, "
+    "next_observations, lengths, terminated, truncated, component, and a JSON 'metadata' string) written by "
+    "TrajectoryDataset.save or MISGPOMDP.save_dataset"
+)
 
 
 def _jsonable(value: Any, what: str) -> Any:
@@ -395,16 +403,28 @@ class TrajectoryDataset:
         path = Path(path)
         if not path.exists() and path.suffix != ".npz" and path.with_name(path.name + ".npz").exists():
             path = path.with_name(path.name + ".npz")
+        if not path.exists():
+            tried = "" if path.suffix == ".npz" else f" (nor {path.name}.npz)"
+            raise FileNotFoundError(errno.ENOENT, f"no dataset file {str(path)!r}{tried}: {FILE_DESCRIPTION}", str(path))
+        if path.is_dir():
+            raise IsADirectoryError(
+                errno.EISDIR, f"{str(path)!r} is a folder, not a dataset file: {FILE_DESCRIPTION}", str(path)
+            )
+        if not zipfile.is_zipfile(path):
+            # np.load would try to unpickle it and advise allow_pickle=True: never do that with a dataset path
+            with open(path, "rb") as stream:
+                start = stream.read(16)
+            raise ValueError(
+                f"{path} is not a readable TrajectoryDataset archive (it starts with {start!r}): {FILE_DESCRIPTION}"
+            )
         try:
             with np.load(path, allow_pickle=False) as archive:
                 contents = {key: archive[key] for key in archive.files}
-        except FileNotFoundError:
-            raise
         except Exception as error:
-            raise ValueError(f"{path} is not a readable TrajectoryDataset archive: {error}") from error
+            raise ValueError(f"{path} is not a readable TrajectoryDataset archive ({error}): {FILE_DESCRIPTION}") from error
         missing = [key for key in (*_ARRAY_KEYS, "metadata") if key not in contents]
         if missing:
-            raise ValueError(f"{path} is not a TrajectoryDataset archive: missing {missing}")
+            raise ValueError(f"{path} is not a TrajectoryDataset archive: missing {missing}; {FILE_DESCRIPTION}")
         try:
             metadata = json.loads(str(contents["metadata"]))
         except json.JSONDecodeError as error:
@@ -564,7 +584,7 @@ def _run_episode(env: gym.Env, family: Any, theta: np.ndarray, rng: np.random.Ge
     while not (terminated or truncated):
         flat_obs = np.asarray(obs, dtype=np.float64).reshape(-1)
         action = family.sample(theta, flat_obs[None], rng)[0]
-        next_obs, reward, terminated, truncated, _ = env.step(np.clip(action, low, high).reshape(env.action_space.shape))
+        next_obs, reward, terminated, truncated, _ = env.step(np.clip(action.reshape(env.action_space.shape), low, high))
         observations.append(flat_obs)
         actions.append(action)
         rewards.append(float(reward))

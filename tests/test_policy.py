@@ -47,9 +47,11 @@ CONFIGS = {
 }
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("name", sorted(CONFIGS))
-def test_deterministic_prediction_is_the_linear_mean(name: str) -> None:
-    policy = make_policy(**CONFIGS[name])
+def test_deterministic_prediction_is_the_linear_mean(name: str, dtype: type) -> None:
+    action_space = spaces.Box(-8.0, 8.0, (2,), dtype)
+    policy = LinearPolicy(OBS_SPACE, action_space, constant(0.1), **CONFIGS[name])
     rng = np.random.default_rng(0)
     n_features = policy.feature_map.n_features
     theta = rng.uniform(-0.5, 0.5, size=2 * n_features)
@@ -57,12 +59,15 @@ def test_deterministic_prediction_is_the_linear_mean(name: str) -> None:
     obs = rng.uniform(-3.0, 3.0, size=(6, 2))
     actions, _ = policy.predict(obs, deterministic=True)
     assert actions.shape == (6, 2)
-    assert actions.dtype == np.float64
+    # SB3's contract: actions of the action space's dtype, inside the space (float32 rounding of the float64 mean)
+    assert actions.dtype == dtype
+    assert all(action_space.contains(a) for a in actions)
+    tolerance = 1e-12 if dtype == np.float64 else 1e-6
     expected = phi(policy, obs) @ theta.reshape(2, n_features).T
-    np.testing.assert_allclose(actions, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(actions, expected, rtol=tolerance, atol=tolerance)
     single, _ = policy.predict(obs[0], deterministic=True)
-    assert single.shape == (2,)
-    np.testing.assert_allclose(single, expected[0], rtol=1e-12, atol=1e-12)
+    assert single.shape == (2,) and single.dtype == dtype
+    np.testing.assert_allclose(single, expected[0], rtol=tolerance, atol=tolerance)
     np.testing.assert_allclose(policy.density_family().mean(theta, obs), expected, rtol=1e-12, atol=1e-12)
 
 

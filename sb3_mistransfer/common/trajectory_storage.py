@@ -5,16 +5,20 @@ Storage only: no densities are evaluated here (the mixture caches live in :mod:`
 Rows are appended one component at a time and can be evicted by whole components; arrays double when full.
 """
 
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning, residual_test
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily, density_family
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+#: what :meth:`TrajectoryStorage.prepare` does when a component's actions do not fit its recorded behaviour policy
+BehaviourCheck = Literal["off", "warn", "error"]
 _STEP_ARRAYS = ("observations", "actions", "next_observations", "raw_rewards", "rewards", "mask")
 _ROW_ARRAYS = ("lengths", "terminated", "truncated", "component")
 
@@ -225,19 +229,27 @@ class TrajectoryStorage:
         lengths: np.ndarray,
         terminated: np.ndarray,
         truncated: np.ndarray,
+        behaviour_check: BehaviourCheck = "off",
+        name: str | None = None,
     ) -> PreparedComponent:
         """
         Validate one component and fit it to the horizon without storing anything.
 
+        :param behaviour_check: test whether the recorded behaviour policy explains the actions
+            (:func:`~sb3_mistransfer.common.behaviour_check.residual_test`): "warn" issues a
+            :class:`~sb3_mistransfer.common.behaviour_check.BehaviourPolicyMismatchWarning`, "error" raises a
+            ``ValueError``, "off" skips the test (batches the learner sampled itself)
+        :param name: how messages name the component (default: its env id and task)
         :return: the prepared component, to be stored with :meth:`commit`
         """
+        name = f"component {meta.env_id} {meta.task}" if name is None else name
         n_new = int(np.asarray(lengths).shape[0])
         if n_new == 0:
             raise ValueError("a component needs at least one trajectory")
         family = density_family(meta.policy, meta.policy_kwargs, self.obs_dim, self.action_dim)
         if meta.policy_params.shape[0] != family.n_mean_params:
             raise ValueError(
-                f"component {meta.env_id} {meta.task}: behaviour parameters have {meta.policy_params.shape[0]} entries, "
+                f"{name}: behaviour parameters have {meta.policy_params.shape[0]} entries, "
                 f"policy {meta.policy} {meta.policy_kwargs} expects {family.n_mean_params}"
             )
         recorded_lengths = np.asarray(lengths, dtype=np.int64)
@@ -248,9 +260,11 @@ class TrajectoryStorage:
         nxt = self._fit_horizon(np.asarray(next_observations, dtype=np.float64).reshape(n_new, -1, self.obs_dim))
         raw = self._fit_horizon(np.asarray(rewards, dtype=np.float64).reshape(n_new, -1))
         mask = np.arange(self.horizon)[None, :] < fitted_lengths[:, None]
-        for name, values in (("observations", obs), ("actions", act), ("next_observations", nxt), ("rewards", raw)):
+        for key, values in (("observations", obs), ("actions", act), ("next_observations", nxt), ("rewards", raw)):
             if not np.all(np.isfinite(values[mask])):
-                raise ValueError(f"{name} of component {meta.env_id} {meta.task} contain non-finite values")
+                raise ValueError(f"{key} of {name} contain non-finite values")
+        if behaviour_check != "off":
+            self.check_behaviour(meta, obs, act, mask, behaviour_check, name)
         key = meta.task_key
         task_index = self.task_keys.index(key) if key in self.task_keys else len(self.task_keys)
         is_target = task_index == 0
@@ -273,6 +287,43 @@ class TrajectoryStorage:
             terminated=np.asarray(terminated, dtype=bool) & ~cut,
             truncated=np.asarray(truncated, dtype=bool) | cut,
         )
+
+    def check_behaviour(
+        self, meta: Component, obs: np.ndarray, act: np.ndarray, mask: np.ndarray, mode: BehaviourCheck, name: str
+    ) -> None:
+        """
+        Warn (``mode="warn"``) or raise (``"error"``) when the recorded behaviour policy of a component does not
+        explain its actions (:func:`~sb3_mistransfer.common.behaviour_check.residual_test`).
+
+        :param meta: the component's metadata
+        :param obs: ``(n, T, ...)`` observations (flattened to the storage's ``obs_dim``)
+        :param act: ``(n, T, ...)`` unclipped actions
+        :param mask: ``(n, T)`` valid steps
+        :param mode: "off", "warn" or "error"
+        :param name: how the message names the component
+        """
+        if mode == "off":
+            return
+        n = int(mask.shape[0])
+        family = density_family(meta.policy, meta.policy_kwargs, self.obs_dim, self.action_dim)
+        obs = np.asarray(obs, dtype=np.float64).reshape(n, -1, self.obs_dim)
+        act = np.asarray(act, dtype=np.float64).reshape(n, -1, self.action_dim)
+        mask = np.asarray(mask, dtype=bool)
+        if meta.policy_params.shape[0] != family.n_mean_params or not (
+            np.all(np.isfinite(obs[mask])) and np.all(np.isfinite(act[mask]))
+        ):
+            return  # prepare() refuses such a component with the precise reason
+        outcome = residual_test(family, meta.policy_params, obs, act, mask)
+        if outcome is None or not outcome.rejected:
+            return
+        message = (
+            f"{name}: its actions are not explained by its recorded behaviour policy ({meta.policy}, policy_params "
+            f"{meta.policy_params.tolist()}, {meta.policy_kwargs}): {outcome.describe()}; its importance weights would "
+            "be wrong (check the component's policy_params and log_std_init)"
+        )
+        if mode == "error":
+            raise ValueError(message)
+        warnings.warn(message, BehaviourPolicyMismatchWarning, stacklevel=3)
 
     def _target_rewards(
         self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray, raw: np.ndarray, mask: np.ndarray

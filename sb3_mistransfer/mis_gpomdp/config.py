@@ -4,12 +4,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
 from sb3_mistransfer.estimators import ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.models import make_model_estimator
 
 if TYPE_CHECKING:
+    from sb3_mistransfer.dataset import TrajectoryDataset
     from sb3_mistransfer.mis_gpomdp.mis_gpomdp import MISGPOMDP
 
 OPTIMIZERS: dict[str, type[th.optim.Optimizer]] = {"sgd": th.optim.SGD, "adam": th.optim.Adam}
@@ -46,46 +48,156 @@ def _positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+def _finite_number(value: Any) -> bool:
+    return isinstance(value, int | float | np.number) and not isinstance(value, bool) and bool(np.isfinite(value))
+
+
+def check_learning_rate(value: Any, progress_remaining: float | None = None) -> float:
+    """
+    A step size must be a finite number >= 0 (a NaN or infinite step would turn theta into NaN/inf).
+
+    :param value: the step size (the value of the schedule at ``progress_remaining`` when given)
+    :param progress_remaining: where a schedule was evaluated (for the message)
+    :return: the step size as a float
+    """
+    where = "" if progress_remaining is None else f" (the schedule's value at progress_remaining={progress_remaining:g})"
+    if not _finite_number(value) or value < 0:
+        raise ValueError(f"learning_rate must be a finite number >= 0, got {value!r}{where}")
+    return float(value)
+
+
+def _check_learning_rate_argument(learning_rate: Any) -> None:
+    if callable(learning_rate):
+        # SB3 builds the optimizer with the schedule's value at the start of training (progress_remaining = 1).
+        check_learning_rate(learning_rate(1.0), 1.0)
+    else:
+        check_learning_rate(learning_rate)
+
+
+def optimizer_class(optimizer: str | None, policy_kwargs: dict[str, Any] | None) -> type[th.optim.Optimizer]:
+    """
+    The torch optimizer of a run: ``policy_kwargs["optimizer_class"]`` (SB3's way, any torch optimizer) or the
+    ``optimizer`` shortcut (``"sgd"`` when neither is given). Both may be given only if they name the same class.
+
+    :param optimizer: ``None``, ``"sgd"`` or ``"adam"`` (case-insensitive)
+    :param policy_kwargs: the policy keyword arguments
+    :return: the optimizer class
+    """
+    if optimizer is not None and (not isinstance(optimizer, str) or optimizer.lower() not in OPTIMIZERS):
+        raise ValueError(f"unknown optimizer {optimizer!r}; expected one of {sorted(OPTIMIZERS)} or None")
+    chosen = policy_kwargs.get("optimizer_class") if policy_kwargs else None
+    if chosen is None:
+        return OPTIMIZERS[(optimizer or "sgd").lower()]
+    if not (isinstance(chosen, type) and issubclass(chosen, th.optim.Optimizer)):
+        raise TypeError(f"policy_kwargs['optimizer_class'] must be a torch.optim.Optimizer subclass, got {chosen!r}")
+    if optimizer is not None and chosen is not OPTIMIZERS[optimizer.lower()]:
+        raise ValueError(
+            f"optimizer={optimizer!r} conflicts with policy_kwargs['optimizer_class']={chosen.__name__}; give only one "
+            "(optimizer='sgd'|'adam' is a shortcut for policy_kwargs=dict(optimizer_class=...))"
+        )
+    return chosen
+
+
+def _check_batch_settings(model: "MISGPOMDP", transfer: bool) -> None:
+    for name in ("n_min", "batch_episodes", "max_batch_episodes", "cv_folds"):
+        setattr(model, name, _positive_int(name, getattr(model, name)))
+    if not _finite_number(model.ess_min) or model.ess_min <= 0:
+        raise ValueError(f"ess_min must be a positive number, got {model.ess_min!r}")
+    if model.adaptive_batch and model.n_min > model.max_batch_episodes:
+        raise ValueError(
+            f"n_min={model.n_min} exceeds max_batch_episodes={model.max_batch_episodes}: every adaptive batch holds at "
+            "least n_min and at most max_batch_episodes episodes"
+        )
+    if transfer and model.estimator in ("CV", "PDCV") and model.cv_fit == "crossfit":
+        if model.cv_folds < 2:
+            raise ValueError(f"cv_fit='crossfit' needs cv_folds >= 2, got cv_folds={model.cv_folds}")
+        smallest, name = (model.n_min, "n_min") if model.adaptive_batch else (model.batch_episodes, "batch_episodes")
+        if smallest < 2:
+            raise ValueError(
+                f"{name}={smallest} with estimator={model.estimator!r} and cv_fit='crossfit': cross-fitted control "
+                f"variates need at least 2 episodes in every batch; use {name} >= 2 or cv_fit='insample'"
+            )
+
+
 def validate_hyperparameters(model: "MISGPOMDP") -> None:
     """
-    Check every hyper-parameter of ``model`` and normalise names in place (estimator, optimizer).
+    Check every hyper-parameter of ``model``, alone and in combination, and normalise names in place (estimator,
+    optimizer), so that a bad configuration fails at construction with a message naming the parameters.
 
     :param model: the algorithm, before its model is set up
     """
     model.estimator = normalize_estimator(model.estimator)
-    if not isinstance(model.optimizer, str) or model.optimizer.lower() not in OPTIMIZERS:
-        raise ValueError(f"unknown optimizer {model.optimizer!r}; expected one of {sorted(OPTIMIZERS)}")
-    model.optimizer = model.optimizer.lower()
+    policy_kwargs = model.policy_kwargs
+    if policy_kwargs is not None and not isinstance(policy_kwargs, dict):
+        raise TypeError(f"policy_kwargs must be a dict, got {type(policy_kwargs).__name__}")
+    optimizer_class(model.optimizer, policy_kwargs)
+    if model.optimizer is not None:
+        model.optimizer = model.optimizer.lower()
+    _check_learning_rate_argument(model.learning_rate)
     transfer = model.estimator in TRANSFER_ESTIMATORS
     if model.adaptive_batch is None:
         model.adaptive_batch = transfer
+    if not isinstance(model.adaptive_batch, bool | np.bool_):
+        raise ValueError(f"adaptive_batch must be True, False or None, got {model.adaptive_batch!r}")
     if model.adaptive_batch and not transfer:
         raise ValueError(
             f"adaptive_batch=True needs importance weights; estimator {model.estimator} uses the last batch only "
             "(set batch_episodes instead)"
         )
-    for name in ("n_min", "batch_episodes", "cv_folds"):
-        setattr(model, name, _positive_int(name, getattr(model, name)))
-    ess_min = model.ess_min
-    numeric = isinstance(ess_min, int | float | np.number) and not isinstance(ess_min, bool)
-    if not numeric or not np.isfinite(ess_min) or ess_min <= 0:
-        raise ValueError(f"ess_min must be a positive number, got {model.ess_min!r}")
     if model.cv_fit not in CV_FITS:
         raise ValueError(f"unknown cv_fit {model.cv_fit!r}; expected one of {CV_FITS}")
     if model.cv_groups not in CV_GROUPINGS:
         raise ValueError(f"unknown cv_groups {model.cv_groups!r}; expected one of {CV_GROUPINGS}")
     if model.baseline not in BASELINES:
         raise ValueError(f"unknown baseline {model.baseline!r}; expected one of {BASELINES}")
+    _check_batch_settings(model, transfer)
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
     make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
     if model.source_models not in SOURCE_MODELS:
         raise ValueError(f"unknown source_models {model.source_models!r}; expected one of {SOURCE_MODELS}")
     if model.source_models == "estimated":
         raise ValueError("source_models='estimated' is not available in this version; use 'known'")
-    if not 0.0 <= float(model.gamma) <= 1.0:
-        raise ValueError(f"gamma must be in [0, 1], got {model.gamma}")
-    policy_kwargs = model.policy_kwargs or {}
-    if "optimizer_class" in policy_kwargs and policy_kwargs["optimizer_class"] is not OPTIMIZERS[model.optimizer]:
+    if not _finite_number(model.gamma) or not 0.0 <= float(model.gamma) <= 1.0:
+        raise ValueError(f"gamma must be a number in [0, 1], got {model.gamma!r}")
+    if model.horizon is not None:
+        model.horizon = _positive_int("horizon", model.horizon)
+
+
+def check_sources(model: "MISGPOMDP", dataset: "TrajectoryDataset") -> None:
+    """
+    Refuse source data the configured estimator cannot use, before anything is built.
+
+    :param model: the (validated) algorithm
+    :param dataset: the source dataset
+    """
+    if model.estimator in ("CV", "PDCV") and model.cv_fit == "crossfit" and dataset.n_components:
+        sizes = dataset.component_sizes
+        small = [int(j) for j in np.flatnonzero(sizes < 2)]
+        if small:
+            meta = dataset.components[small[0]]
+            raise ValueError(
+                f"source components {small} have a single trajectory (first: {meta.env_id} {meta.task}); "
+                f"cv_fit='crossfit' of estimator={model.estimator!r} needs at least 2 per component: collect more "
+                "episodes per (task, policy) pair or use cv_fit='insample'"
+            )
+
+
+def check_vec_normalize(env: VecEnv) -> None:
+    """
+    Refuse a ``VecNormalize`` that changes what is stored: reused trajectories must keep the observations and rewards
+    the dynamics produced, and running statistics change both over time.
+
+    :param env: the target VecEnv
+    """
+    normalizer = unwrap_vec_normalize(env)
+    if normalizer is None:
+        return
+    changed = [name for name, flag in (("observations", normalizer.norm_obs), ("rewards", normalizer.norm_reward)) if flag]
+    if changed:
+        flags = ", ".join(f"norm_{'obs' if name == 'observations' else 'reward'}=True" for name in changed)
         raise ValueError(
-            "give the optimizer either as optimizer='sgd'|'adam' or as policy_kwargs['optimizer_class'], not both"
+            f"VecNormalize({flags}) rescales the {' and '.join(changed)} by running statistics that change over "
+            "time, so trajectories stored at one time would not match those collected later (and importance "
+            "weights need the raw observations); use the env without VecNormalize (or with norm_obs=False, "
+            "norm_reward=False)"
         )

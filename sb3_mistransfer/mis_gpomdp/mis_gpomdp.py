@@ -1,24 +1,34 @@
 """MISGPOMDP: GPOMDP-style policy gradient that reuses trajectories of other tasks and policies through MIS."""
 
+import math
 import os
 import warnings
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import set_random_seed
-from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.seeding import RunSeeds
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
-from sb3_mistransfer.mis_gpomdp.config import OPTIMIZERS, normalize_estimator, validate_hyperparameters
+from sb3_mistransfer.mis_gpomdp.config import (
+    check_learning_rate,
+    check_sources,
+    check_vec_normalize,
+    normalize_estimator,
+    optimizer_class,
+    validate_hyperparameters,
+)
 from sb3_mistransfer.mis_gpomdp.estimation import (
     EstimatorSettings,
     adaptive_batch_size,
@@ -28,7 +38,12 @@ from sb3_mistransfer.mis_gpomdp.estimation import (
 )
 from sb3_mistransfer.mis_gpomdp.policies import LinearPolicy
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
-from sb3_mistransfer.mis_gpomdp.target import TargetTask, describe_target
+from sb3_mistransfer.mis_gpomdp.target import (
+    TargetTask,
+    describe_target,
+    with_default_time_limit,
+    with_default_time_limits,
+)
 from sb3_mistransfer.models import CancellingModelEstimator, ModelEstimator, make_model_estimator, make_task_model
 from sb3_mistransfer.models.base import TransitionModel
 
@@ -36,6 +51,10 @@ SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
 
 #: iterations of the minimum batch that ``learn()`` runs when no budget is given
 DEFAULT_ITERATIONS = 100
+#: default cap on the episodes of one adaptive batch (the ESS rule asks for at most ``ceil(ess_min)``)
+DEFAULT_MAX_BATCH_EPISODES = 1000
+#: log tables ``learn(log_interval="auto")`` writes per call, evenly spaced in env steps (plus the last iteration)
+AUTO_LOG_TABLES = 25
 
 
 def _is_policy_spec(value: Any, aliases: dict[str, type[BasePolicy]]) -> bool:
@@ -57,13 +76,20 @@ class MISGPOMDP(OnPolicyAlgorithm):
     :param sources: source trajectories: a :class:`TrajectoryDataset` or the path of one saved with ``save``
     :param estimator: "IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV" (transfer), "GPOMDP" or "REINFORCE" (no transfer,
         last batch only); case-insensitive
-    :param learning_rate: step size of gradient *ascent* (a float or an SB3 schedule of the remaining progress)
-    :param optimizer: "sgd" or "adam"
+    :param learning_rate: step size of gradient *ascent* (a finite float >= 0 or an SB3 schedule of the remaining
+        progress, whose value is checked before every step)
+    :param optimizer: shortcut for the torch optimizer: "sgd" or "adam"; ``None`` (default) means "sgd" unless
+        ``policy_kwargs["optimizer_class"]`` names one (SB3's way, any ``torch.optim`` class, with
+        ``policy_kwargs["optimizer_kwargs"]``)
     :param adaptive_batch: choose the batch size from the ESS (Prop. A.2 with ``n_min``, ``ess_min``); ``None``:
         True for transfer estimators, False for GPOMDP/REINFORCE
     :param n_min: minimum number of episodes per iteration (adaptive mode)
     :param ess_min: target effective sample size (adaptive mode)
     :param batch_episodes: episodes per iteration when not adaptive
+    :param max_batch_episodes: cap on an adaptive batch (a warning says when the ESS rule asks for more); during
+        ``learn()`` an adaptive batch is also capped by the remaining budget, so a run never exceeds
+        ``total_timesteps`` by more than ``n_min`` episodes (plus up to ``n_envs - 1`` episodes of steps that
+        sub-envs past their quota run while the others finish)
     :param model_estimator: target-model estimator: "ideal" (the env's exact model) or a ``ModelEstimator``
     :param model_estimator_kwargs: keyword arguments of a named model estimator
     :param source_models: "known": every source task's exact model from its env id and task parameters
@@ -73,7 +99,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         per "component" (the paper's literal choice, one per batch) or "none" (only the baseline column)
     :param baseline: optimal-baseline fit of GPOMDP/REINFORCE: "loo" (leave-one-out, unbiased), "insample", "none"
     :param gamma: discount factor; ``None`` takes the env's ``gamma`` attribute (0.99 if it has none)
-    :param horizon: episode horizon T; ``None`` takes the env's ``max_episode_steps``
+    :param horizon: episode horizon T; ``None`` takes the env's time limit (``env.spec.max_episode_steps`` or a
+        ``TimeLimit`` wrapper); an env without any limit is wrapped in ``TimeLimit(env, DEFAULT_HORIZON)`` (1000 steps)
+        with a warning
     :param stats_window_size: window of the rollout statistics
     :param tensorboard_log: tensorboard log directory
     :param policy_kwargs: policy keyword arguments (see :class:`LinearPolicy`)
@@ -94,11 +122,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
         sources: TrajectoryDataset | str | os.PathLike[str] | None = None,
         estimator: str = "PDCV",
         learning_rate: float | Schedule = 1e-5,
-        optimizer: str = "sgd",
+        optimizer: str | None = None,
         adaptive_batch: bool | None = None,
         n_min: int = 5,
         ess_min: float = 20,
         batch_episodes: int = 10,
+        max_batch_episodes: int = DEFAULT_MAX_BATCH_EPISODES,
         model_estimator: str | ModelEstimator = "ideal",
         model_estimator_kwargs: dict[str, Any] | None = None,
         source_models: str = "known",
@@ -151,6 +180,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.n_min = n_min
         self.ess_min = ess_min
         self.batch_episodes = batch_episodes
+        self.max_batch_episodes = max_batch_episodes
         self.model_estimator = model_estimator
         self.model_estimator_kwargs = model_estimator_kwargs
         self.source_models = source_models
@@ -180,7 +210,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         policy_kwargs = dict(self.policy_kwargs or {})
-        policy_kwargs.setdefault("optimizer_class", OPTIMIZERS[str(self.optimizer)])
+        policy_kwargs["optimizer_class"] = optimizer_class(self.optimizer, self.policy_kwargs)
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space, self.action_space, self.lr_schedule, use_sde=False, **policy_kwargs
         )
@@ -188,6 +218,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._mid_episode: np.ndarray | None = None
         self.batch_size_episodes = 0
         self.last_ess = float("nan")
+        self._budget_steps: int | None = None
         self.trajectory_buffer: TrajectoryBuffer | None = None
         self.target_model_estimator: ModelEstimator | None = None
         if self.env is not None:
@@ -212,6 +243,20 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if self.env is not None:
             self.env.seed(seeds.integer("envs"))
 
+    @staticmethod
+    def _wrap_env(env: GymEnv | str, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """
+        SB3's wrapping (Monitor, DummyVecEnv), after making an env id (so ``load`` and ``set_env`` take ids as the
+        constructor does) and adding ``TimeLimit(env, DEFAULT_HORIZON)`` to a gymnasium env without any time limit.
+        """
+        if isinstance(env, str):
+            env = maybe_make_env(env, verbose)
+        if isinstance(env, gym.Env):
+            env = with_default_time_limit(env)
+        elif isinstance(env, VecEnv):
+            with_default_time_limits(env)
+        return OnPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+
     def _source_datasets(self) -> list[TrajectoryDataset]:
         """The ``sources`` argument as the list of datasets the buffer starts with (empty for GPOMDP/REINFORCE)."""
         sources = self.sources
@@ -219,9 +264,20 @@ class MISGPOMDP(OnPolicyAlgorithm):
             sources = TrajectoryDataset.load(sources)
         elif sources is not None and not isinstance(sources, TrajectoryDataset):
             raise TypeError(f"sources must be a TrajectoryDataset or a path to one, got {type(sources).__name__}")
-        if sources is not None and not self.is_transfer:
+        if sources is None:
+            return []
+        if not self.is_transfer:
             warnings.warn(f"estimator {self.estimator} uses only the last target batch: the sources are ignored", stacklevel=3)
-        return [sources] if sources is not None and self.is_transfer else []
+            return []
+        if len(sources) == 0:
+            warnings.warn(
+                "sources is an empty dataset: no source data is transferred, the run is plain sample reuse of the "
+                "learner's own batches",
+                stacklevel=3,
+            )
+            return []
+        check_sources(self, sources)
+        return [sources]
 
     def _target_model_estimator(self, target: TargetTask, datasets: list[TrajectoryDataset]) -> ModelEstimator | None:
         """The target-model estimator of a transfer estimator (None for the on-policy ones, which need no densities)."""
@@ -243,8 +299,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
         """(Re)build the buffer and the target-model estimator for the current env and add ``datasets``."""
         assert self.env is not None
-        if unwrap_vec_normalize(self.env) is not None:
-            raise ValueError("VecNormalize changes observations over time, which breaks trajectory reuse; use raw envs")
+        check_vec_normalize(self.env)
         target = describe_target(self.env, self.horizon)
         gamma = float(target.gamma) if self._gamma_from_env and target.gamma is not None else float(self.gamma)
         estimator = self._target_model_estimator(target, datasets)
@@ -289,7 +344,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         Set a new target env (same spaces). When its task differs, the buffer is rebuilt for the new target: every
         stored trajectory (including past target batches) becomes source data of the new task.
 
-        :param env: the new environment
+        :param env: the new environment (a gymnasium env, its id, or a VecEnv)
         :param force_reset: reset before the next training step
         """
         super().set_env(env, force_reset)
@@ -332,6 +387,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         :param path: file path or dataset
         """
         dataset = path if isinstance(path, TrajectoryDataset) else TrajectoryDataset.load(path)
+        if self.is_transfer:
+            check_sources(self, dataset)
         self._build_buffer([dataset])
 
     # -- policy parameters --------------------------------------------------------------------------------------
@@ -376,14 +433,29 @@ class MISGPOMDP(OnPolicyAlgorithm):
         return weights_ess(self.estimator_settings, self._weights())
 
     def next_batch_size(self) -> int:
-        """:return: the number of episodes the next iteration collects (Prop. A.2 on the current data, or fixed)."""
+        """
+        :return: the number of episodes the next iteration collects: fixed (``batch_episodes``), or Prop. A.2 on the
+            current data capped by ``max_batch_episodes`` and, during ``learn()``, by the remaining budget
+            (``ceil(remaining steps / horizon)`` episodes, at least ``n_min``)
+        """
         if not self.adaptive_batch:
             return int(self.batch_episodes)
         if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
             weights = np.zeros((0, 1))
         else:
             weights = self._weights()
-        return adaptive_batch_size(self.estimator_settings, weights, self.n_min, self.ess_min)
+        requested = adaptive_batch_size(self.estimator_settings, weights, self.n_min, self.ess_min)
+        if requested > self.max_batch_episodes:
+            warnings.warn(
+                f"the ESS rule asks for more than max_batch_episodes={self.max_batch_episodes} episodes per batch "
+                f"(ess_min={self.ess_min}); batches are capped at {self.max_batch_episodes}",
+                stacklevel=2,
+            )
+            requested = self.max_batch_episodes
+        if self._budget_steps is not None and self.trajectory_buffer is not None:
+            budget_episodes = math.ceil(max(self._budget_steps, 1) / self.trajectory_buffer.horizon)
+            requested = max(self.n_min, min(requested, budget_episodes))
+        return int(requested)
 
     # -- rollouts -----------------------------------------------------------------------------------------------
 
@@ -409,7 +481,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self._last_obs = env.reset()  # type: ignore[assignment]
             self._last_episode_starts = np.ones((n_envs,), dtype=bool)
         family, theta = self.policy.density_family(), self.policy.get_params()
-        low, high = self.action_space.low, self.action_space.high  # type: ignore[attr-defined]
+        low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)  # type: ignore[attr-defined]
         action_shape = self.action_space.shape
         buffer = self.trajectory_buffer
         recorder = EpisodeRecorder(episode_quotas(n_episodes, n_envs), buffer.horizon, buffer.obs_dim, buffer.action_dim)
@@ -469,6 +541,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
     def train(self) -> None:
         """One gradient-ascent step with the chosen estimator on the stored data, then log the statistics."""
         self.policy.set_training_mode(True)
+        # A NaN or infinite step would turn theta into NaN/inf: refuse it before anything changes.
+        check_learning_rate(self.lr_schedule(self._current_progress_remaining), self._current_progress_remaining)
         self._update_learning_rate(self.policy.optimizer)
         buffer = self._require_data()
         weights = self._weights()
@@ -523,20 +597,25 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self: SelfMISGPOMDP,
         total_timesteps: int | None = None,
         callback: MaybeCallback = None,
-        log_interval: int = 1,
+        log_interval: int | Literal["auto"] | None = "auto",
         tb_log_name: str = "MISGPOMDP",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfMISGPOMDP:
         """
-        Train until ``total_timesteps`` env steps (a lower bound: the last batch is always completed).
+        Train until ``total_timesteps`` env steps. The last batch is always completed; adaptive batches are capped by
+        the remaining budget, so the run stops within ``n_min`` episodes past ``total_timesteps`` (fixed batches:
+        within one batch).
 
         Unlike the inherited loop, ``train()`` runs before ``dump_logs()``, so each printed block holds that
-        iteration's ESS, batch size and weight statistics.
+        iteration's ESS, batch size and weight statistics. Iterations are small (a few episodes), so by default the
+        logs are written :data:`AUTO_LOG_TABLES` (25) times per call, evenly spaced in env steps, and after the last
+        iteration; the statistics are recorded at every iteration either way.
 
         :param total_timesteps: env steps; ``None`` runs :meth:`default_total_timesteps`
         :param callback: SB3 callback(s), called at every env step
-        :param log_interval: dump the logs every ``log_interval`` iterations
+        :param log_interval: ``"auto"`` (about 25 log tables per call), an int ``k`` (every ``k`` iterations, as in
+            SB3; 1 writes every iteration to stdout, CSV and tensorboard) or ``None`` (never)
         :param tb_log_name: tensorboard run name
         :param reset_num_timesteps: restart the step counter
         :param progress_bar: show a tqdm/rich progress bar
@@ -546,20 +625,34 @@ class MISGPOMDP(OnPolicyAlgorithm):
             raise ValueError("set an environment (set_env or load(..., env=...)) before learn()")
         if total_timesteps is None:
             total_timesteps = self.default_total_timesteps()
+        if not (log_interval is None or log_interval == "auto" or (isinstance(log_interval, int) and log_interval >= 1)):
+            raise ValueError(f"log_interval must be 'auto', a positive int or None, got {log_interval!r}")
         iteration = 0
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         callback.on_training_start(locals(), globals())
         assert self.env is not None
-        while self.num_timesteps < total_timesteps:
-            if not self.collect_rollouts(self.env, callback):
-                break
-            iteration += 1
-            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
-            self.train()
-            if log_interval is not None and iteration % log_interval == 0:
-                self.dump_logs(iteration)
+        start_timesteps, tables = self.num_timesteps, 0
+        try:
+            while self.num_timesteps < total_timesteps:
+                self._budget_steps = total_timesteps - self.num_timesteps
+                if not self.collect_rollouts(self.env, callback):
+                    break
+                iteration += 1
+                self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+                self.train()
+                if log_interval == "auto":
+                    # the table index reached by the progress of this call; always a table after the last iteration
+                    done = (self.num_timesteps - start_timesteps) / max(total_timesteps - start_timesteps, 1)
+                    reached = AUTO_LOG_TABLES if self.num_timesteps >= total_timesteps else int(AUTO_LOG_TABLES * done)
+                    if reached > tables:
+                        tables = reached
+                        self.dump_logs(iteration)
+                elif log_interval is not None and iteration % log_interval == 0:
+                    self.dump_logs(iteration)
+        finally:
+            self._budget_steps = None
         callback.on_training_end()
         return self
 
@@ -574,6 +667,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "_seeds",
             "_target",
             "_mid_episode",
+            "_budget_steps",
         ]
 
 

@@ -19,10 +19,12 @@ class LinearPolicy(BasePolicy):
     The mean parameters ``Theta`` (``action_dim x n_features``, flattened row-major) are what MISGPOMDP learns;
     the std is fixed at ``exp(log_std_init)`` unless ``learn_log_std=True``. Densities and scores used by the
     estimators come from :meth:`density_family` (closed forms in numpy); torch holds the parameters for the
-    optimizer, ``predict`` and ``save``/``load``.
+    optimizer, ``predict`` and ``save``/``load``. Box spaces of any shape are flattened (as SB3's policies do):
+    ``obs_dim`` and ``action_dim`` are the products of their shapes, and ``predict`` returns actions of the action
+    space's shape and dtype.
 
-    :param observation_space: a flat ``Box`` observation space
-    :param action_space: a ``Box`` action space
+    :param observation_space: a ``Box`` observation space (flattened)
+    :param action_space: a ``Box`` action space (flattened)
     :param lr_schedule: learning-rate schedule (the optimizer's initial learning rate is ``lr_schedule(1)``)
     :param use_sde: must be False (kept for SB3's policy constructor signature)
     :param features: ``"identity"`` or ``"polynomial"``
@@ -57,10 +59,9 @@ class LinearPolicy(BasePolicy):
     ) -> None:
         if use_sde:
             raise ValueError("LinearPolicy does not support gSDE (use_sde=True)")
-        if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
-            raise ValueError(f"LinearPolicy needs a flat Box observation space, got {observation_space}")
-        if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
-            raise ValueError(f"LinearPolicy needs a flat Box action space, got {action_space}")
+        for name, space in (("observation", observation_space), ("action", action_space)):
+            if not isinstance(space, spaces.Box) or int(np.prod(space.shape)) < 1:
+                raise ValueError(f"LinearPolicy needs a non-empty Box {name} space, got {space}")
         super().__init__(
             observation_space,
             action_space,
@@ -76,8 +77,10 @@ class LinearPolicy(BasePolicy):
         self.log_std_init = log_std_init
         self.learn_log_std = learn_log_std
         self.theta_init = None if theta_init is None else [float(v) for v in np.asarray(theta_init).reshape(-1)]
-        self.obs_dim = int(observation_space.shape[0])
-        self.action_dim = int(action_space.shape[0])
+        self.obs_dim = int(np.prod(observation_space.shape))  # type: ignore[arg-type]
+        self.action_dim = int(np.prod(action_space.shape))  # type: ignore[arg-type]
+        # predict() returns actions of the action space's dtype (float32 for most envs), as SB3's policies do
+        self._action_dtype = th.as_tensor(np.zeros(0, dtype=action_space.dtype)).dtype
         self.feature_map = FeatureMap(features, self.obs_dim, degree=degree, scale=scale, bias=bias)
         n_features = self.feature_map.n_features
 
@@ -167,6 +170,5 @@ class LinearPolicy(BasePolicy):
 
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:  # type: ignore[override]
         mean = self._mean(observation)
-        if deterministic:
-            return mean
-        return mean + th.exp(self.log_std) * th.randn_like(mean)
+        actions = mean if deterministic else mean + th.exp(self.log_std) * th.randn_like(mean)
+        return actions.to(self._action_dtype)

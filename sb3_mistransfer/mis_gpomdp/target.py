@@ -1,13 +1,95 @@
 """What a learner needs to know about its target task, read once from the (first) environment."""
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
-from stable_baselines3.common.vec_env import VecEnv
+import gymnasium as gym
+from gymnasium.wrappers import TimeLimit
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
 from sb3_mistransfer.common.trajectory_storage import RewardFn
 from sb3_mistransfer.dataset import task_key
 from sb3_mistransfer.models.base import TransitionModel
+
+#: horizon of an env without any episode limit (it is wrapped in ``TimeLimit(env, DEFAULT_HORIZON)``, with a warning)
+DEFAULT_HORIZON = 1000
+
+
+def _time_limits(env: gym.Env) -> list[int]:
+    """``max_episode_steps`` of every ``TimeLimit`` in the wrapper chain of ``env`` (outermost first)."""
+    limits = []
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, TimeLimit) and env._max_episode_steps is not None:
+            limits.append(int(env._max_episode_steps))
+        env = env.env
+    return limits
+
+
+def episode_limit(env: gym.Env) -> int | None:
+    """
+    :param env: a gymnasium env (possibly wrapped)
+    :return: the number of steps after which its episodes are truncated: the tightest ``TimeLimit`` of its wrapper
+        chain or ``env.spec.max_episode_steps``; None when there is no limit
+    """
+    limits = _time_limits(env)
+    spec = env.spec
+    if spec is not None and spec.max_episode_steps is not None and spec.max_episode_steps > 0:
+        limits.append(int(spec.max_episode_steps))
+    return min(limits) if limits else None
+
+
+def with_default_time_limit(env: gym.Env) -> gym.Env:
+    """
+    MISGPOMDP learns from whole finite episodes, so an env must end its episodes.
+
+    :param env: a gymnasium env
+    :return: ``env`` itself when it has an episode limit; else ``TimeLimit(env, env.horizon)`` when the env declares
+        a ``horizon`` attribute (the ``mistransfer/*`` envs built without ``gym.make``), else
+        ``TimeLimit(env, DEFAULT_HORIZON)`` with a warning. A ``Monitor`` stays outermost, so that it sees the
+        truncations.
+    """
+    if episode_limit(env) is not None:
+        return env
+    declared = _declared_horizon(env)
+    if declared is not None:
+        return _add_time_limit(env, declared)
+    name = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+    warnings.warn(
+        f"{name} has no episode limit (no TimeLimit wrapper, no spec.max_episode_steps): its episodes are truncated "
+        f"after DEFAULT_HORIZON={DEFAULT_HORIZON} steps; wrap it in gymnasium.wrappers.TimeLimit(env, T) (or register "
+        "it with max_episode_steps) to choose the horizon",
+        stacklevel=4,
+    )
+    return _add_time_limit(env, DEFAULT_HORIZON)
+
+
+def _add_time_limit(env: gym.Env, limit: int) -> gym.Env:
+    if isinstance(env, Monitor):
+        env.env = TimeLimit(env.env, limit)  # under the Monitor, which must see the truncated episodes end
+        return env
+    return TimeLimit(env, limit)
+
+
+def with_default_time_limits(env: VecEnv) -> None:
+    """
+    :func:`with_default_time_limit` for every sub-env of an in-process ``DummyVecEnv`` (in place); the sub-envs of
+    other VecEnvs must end their episodes themselves (see :func:`describe_target`).
+
+    :param env: a VecEnv
+    """
+    base = env.unwrapped if isinstance(env, VecEnvWrapper) else env
+    if isinstance(base, DummyVecEnv):
+        base.envs = [with_default_time_limit(sub_env) for sub_env in base.envs]
+
+
+def _declared_horizon(env: gym.Env) -> int | None:
+    try:
+        horizon = env.get_wrapper_attr("horizon")
+    except AttributeError:
+        return None
+    return int(horizon) if isinstance(horizon, int) and not isinstance(horizon, bool) and horizon >= 1 else None
 
 
 @dataclass(frozen=True)
@@ -40,19 +122,42 @@ def _env_attr(env: VecEnv, name: str, default: Any = None) -> Any:
         return default
 
 
+def _vec_episode_limit(env: VecEnv) -> int | None:
+    """The episode limit of the first sub-env: read from its wrapper chain in-process, else through ``get_attr``."""
+    base = env.unwrapped if isinstance(env, VecEnvWrapper) else env
+    if isinstance(base, DummyVecEnv):
+        return episode_limit(base.envs[0])
+    spec = _env_attr(env, "spec")
+    limit = spec.max_episode_steps if spec is not None else None
+    if limit is None or limit <= 0:
+        limit = _env_attr(env, "_max_episode_steps")  # the outermost TimeLimit of a sub-env in another process
+    return int(limit) if limit is not None else None
+
+
 def describe_target(env: VecEnv, horizon: int | None) -> TargetTask:
     """
+    The horizon is the user's ``horizon`` (at most the env's limit), else the env's limit (the tightest
+    ``TimeLimit`` of the first sub-env's wrapper chain, or its ``spec.max_episode_steps``), else its ``horizon``
+    attribute, else :data:`DEFAULT_HORIZON` with a warning (episodes longer than that are cut there).
+
     :param env: the target VecEnv (its first sub-env is read)
     :param horizon: the user's horizon, or None to read the env's time limit
     :return: the target description
     """
     spec = _env_attr(env, "spec")
     env_id = spec.id if spec is not None else type(_env_attr(env, "unwrapped")).__name__
-    limit = spec.max_episode_steps if spec is not None else None
+    limit = _vec_episode_limit(env)
     if horizon is None:
         horizon = limit if limit is not None else _env_attr(env, "horizon")
-    if horizon is None or int(horizon) != horizon or horizon < 1:
-        raise ValueError(f"cannot tell the horizon of {env_id}: pass horizon=T or register it with max_episode_steps")
+    if horizon is None:
+        warnings.warn(
+            f"{env_id} has no episode limit: MISGPOMDP uses DEFAULT_HORIZON={DEFAULT_HORIZON} (episodes still running "
+            "then are cut there and their remaining steps skipped); pass horizon=T or wrap the env in TimeLimit",
+            stacklevel=4,
+        )
+        horizon = DEFAULT_HORIZON
+    if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be a positive integer, got {horizon!r} (env {env_id})")
     horizon = int(horizon)
     if limit is not None and horizon > limit:
         raise ValueError(f"horizon {horizon} exceeds the env's time limit {limit}")

@@ -1,6 +1,6 @@
 """
-Bad input to MISGPOMDP and its data: every public entry point fails with an error that names the problem
-(DESIGN.md, "Invariants"), and a failed call leaves the model and the files on disk as they were.
+Bad input to MISGPOMDP and its data: every public entry point fails with an error that names the problem, and
+a failed call leaves the model and the files on disk as they were.
 """
 
 import dataclasses
@@ -12,6 +12,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
@@ -64,7 +65,14 @@ CONFIG_ERRORS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"estimator": "NES"}, ValueError, r"unknown estimator 'NES'"),
     ({"estimator": 3}, TypeError, r"estimator must be a string"),
     ({"optimizer": "rmsprop"}, ValueError, r"unknown optimizer 'rmsprop'"),
-    ({"optimizer": None}, ValueError, r"unknown optimizer None"),
+    ({"optimizer": 3}, ValueError, r"unknown optimizer 3"),
+    (
+        {"optimizer": "adam", "policy_kwargs": {"optimizer_class": th.optim.SGD}},
+        ValueError,
+        r"optimizer='adam' conflicts with policy_kwargs\['optimizer_class'\]=SGD",
+    ),
+    ({"policy_kwargs": {"optimizer_class": "RMSprop"}}, TypeError, r"optimizer_class'\] must be a torch.optim.Optimizer"),
+    ({"policy_kwargs": [("features", "identity")]}, TypeError, r"policy_kwargs must be a dict, got list"),
     ({"cv_fit": "bootstrap"}, ValueError, r"unknown cv_fit 'bootstrap'"),
     ({"cv_groups": "policy"}, ValueError, r"unknown cv_groups 'policy'"),
     ({"baseline": "mean"}, ValueError, r"unknown baseline 'mean'"),
@@ -79,7 +87,9 @@ CONFIG_ERRORS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"ess_min": "20"}, ValueError, r"ess_min must be a positive number, got '20'"),
     ({"batch_episodes": 0, "estimator": "GPOMDP"}, ValueError, r"batch_episodes must be a positive integer"),
     ({"cv_folds": 0}, ValueError, r"cv_folds must be a positive integer"),
-    ({"gamma": 1.5}, ValueError, r"gamma must be in \[0, 1\], got 1.5"),
+    ({"gamma": 1.5}, ValueError, r"gamma must be a number in \[0, 1\], got 1.5"),
+    ({"gamma": math.nan}, ValueError, r"gamma must be a number in \[0, 1\], got nan"),
+    ({"gamma": "0.9"}, ValueError, r"gamma must be a number in \[0, 1\], got '0.9'"),
     ({"model_estimator": "gp"}, ValueError, r"model_estimator='gp' is not available in this version"),
     ({"model_estimator": "gp", "estimator": "GPOMDP"}, ValueError, r"model_estimator='gp' is not available"),
     ({"model_estimator": "kernel-magic"}, ValueError, r"unknown model_estimator 'kernel-magic'"),
@@ -89,7 +99,31 @@ CONFIG_ERRORS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"source_models": "guessed"}, ValueError, r"unknown source_models 'guessed'"),
     ({"adaptive_batch": True, "estimator": "GPOMDP"}, ValueError, r"adaptive_batch=True needs importance weights"),
     ({"horizon": 30}, ValueError, r"horizon 30 exceeds the env's time limit 20"),
-    ({"horizon": 0}, ValueError, r"cannot tell the horizon"),
+    ({"horizon": 0}, ValueError, r"horizon must be a positive integer, got 0"),
+    ({"horizon": 12.5}, ValueError, r"horizon must be a positive integer, got 12.5"),
+    ({"horizon": True}, ValueError, r"horizon must be a positive integer, got True"),
+    # combinations that used to fail only some iterations later
+    ({"n_min": 1}, ValueError, r"n_min=1 with estimator='PDCV' and cv_fit='crossfit'.*n_min >= 2 or cv_fit='insample'"),
+    ({"n_min": 1, "estimator": "CV"}, ValueError, r"n_min=1 with estimator='CV' and cv_fit='crossfit'"),
+    (
+        {"adaptive_batch": False, "batch_episodes": 1},
+        ValueError,
+        r"batch_episodes=1 with estimator='PDCV' and cv_fit='crossfit'",
+    ),
+    ({"cv_folds": 1}, ValueError, r"cv_fit='crossfit' needs cv_folds >= 2, got cv_folds=1"),
+    ({"n_min": 30, "max_batch_episodes": 20}, ValueError, r"n_min=30 exceeds max_batch_episodes=20"),
+    ({"max_batch_episodes": 0}, ValueError, r"max_batch_episodes must be a positive integer, got 0"),
+    ({"adaptive_batch": "yes"}, ValueError, r"adaptive_batch must be True, False or None, got 'yes'"),
+    # non-finite or negative step sizes (a float or a schedule's initial value)
+    ({"learning_rate": math.nan}, ValueError, r"learning_rate must be a finite number >= 0, got nan"),
+    ({"learning_rate": math.inf}, ValueError, r"learning_rate must be a finite number >= 0, got inf"),
+    ({"learning_rate": -1e-3}, ValueError, r"learning_rate must be a finite number >= 0, got -0.001"),
+    ({"learning_rate": "1e-3"}, ValueError, r"learning_rate must be a finite number >= 0, got '1e-3'"),
+    (
+        {"learning_rate": lambda progress: math.nan},
+        ValueError,
+        r"learning_rate must be a finite number >= 0, got nan \(the schedule's value at progress_remaining=1\)",
+    ),
     ({"policy_kwargs": {"theta_init": [0.1, 0.2]}}, ValueError, r"theta_init must hold 1 finite values"),
     ({"policy_kwargs": {"theta_init": [math.nan]}}, ValueError, r"theta_init must hold 1 finite values"),
     ({"policy_kwargs": {"features": "rbf"}}, ValueError, r"unknown features 'rbf'"),
@@ -271,7 +305,7 @@ def test_non_finite_values_in_a_dataset(tmp_path: Path, lqg_sources: TrajectoryD
     # changed in place after validation: the buffer checks again
     tampered = lqg_sources.copy()
     getattr(tampered, key)[1, 3] = value
-    with pytest.raises(ValueError, match=rf"{key} of component {LQG} .* contain non-finite values"):
+    with pytest.raises(ValueError, match=rf"{key} of source component 0 \({LQG} .*\) contain non-finite values"):
         MISGPOMDP(LQG, sources=tampered)
 
 

@@ -72,7 +72,10 @@ def lqg_model(sources: TrajectoryDataset | None = None, env: Any = LQG, **kwargs
 
 
 def run_iterations(model: MISGPOMDP, n: int, callback: BaseCallback | None = None) -> MISGPOMDP:
-    """Exactly ``n`` iterations: a budget of 1 step always completes one whole batch and then stops."""
+    """
+    Exactly ``n`` iterations: a budget of 1 step always completes one whole batch and then stops (an adaptive batch
+    is then capped by the budget: ``n_min`` episodes).
+    """
     model.learn(1, callback=callback)
     for _ in range(n - 1):
         model.learn(1, callback=callback, reset_num_timesteps=False)
@@ -705,7 +708,8 @@ def test_estimator_names_are_case_insensitive(name: str, canonical: str) -> None
 def test_sample_reuse_without_sources(estimator: str) -> None:
     model = lqg_model(estimator=estimator, learning_rate=1e-4)
     recorder = Recorder()
-    run_iterations(model, 3, callback=recorder)
+    model.learn(5 * LQG_T, callback=recorder)  # a budget of 5 episodes: room for the ESS rule's first batch
+    run_iterations(model, 2, callback=recorder)
     buffer = model.trajectory_buffer
     assert buffer.n_components == buffer.n_target_components == 3
     assert len(buffer) == sum(r["batch_episodes"] for r in recorder.iterations)
@@ -738,7 +742,7 @@ def test_logged_values_belong_to_their_iteration(tmp_path: Path, lqg_sources: Tr
     model = lqg_model(lqg_sources, learning_rate=1e-4)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     recorder = Recorder()
-    model.learn(400, callback=recorder)
+    model.learn(400, callback=recorder, log_interval=1)
     n_iterations = model._n_updates
     assert n_iterations >= 3
     with open(tmp_path / "progress.csv", newline="") as handle:

@@ -1,5 +1,5 @@
 """
-Slow: sample efficiency on the paper's LQR transfer setting (5 random source tasks per seed, paper
+Slow: sample efficiency on the paper's 1-D LQG transfer setting (5 random source tasks per seed, paper
 hyper-parameters, 8 seeds). Run with ``python -m pytest -m slow``.
 """
 

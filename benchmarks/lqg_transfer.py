@@ -1,10 +1,12 @@
 """
-Benchmark: the paper's LQR transfer setting (SPEC §6; 5 source tasks x 8 gains x 20 episodes, SGD 1e-5,
-n_min 5, ESS_min 20), 100 iterations of PDCV against 100 iterations of GPOMDP (batch 10), then the estimator's
-cost per iteration against the number of stored trajectories n and components M.
+Benchmark on the paper's 1-D LQG transfer setting (mistransfer/LQG1D-v0; Tirinzoni et al. 2019, Section 6.1 and
+Table 1: 5 source tasks x 8 behaviour gains x 20 episodes, SGD 1e-5, n_min 5, ESS_min 20): ITERATIONS iterations
+of PDCV against ITERATIONS iterations of GPOMDP (batch 10), then the cost of one PDCV estimate against the number
+of stored trajectories n and components M.
 
-    python benchmarks/lqr_transfer.py                # default BLAS threads
-    python benchmarks/lqr_transfer.py --threads 1    # single-threaded BLAS (set before numpy is imported)
+    python benchmarks/lqg_transfer.py                  # default BLAS threads
+    python benchmarks/lqg_transfer.py --threads 1      # single-threaded BLAS (set before numpy is imported)
+    python benchmarks/lqg_transfer.py --iterations 10 --no-scaling   # a quick look
 
 Prints wall times, their ratio, per-iteration timings and log-log growth exponents.
 """
@@ -14,12 +16,30 @@ import os
 import sys
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every option's default in its help."""
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
 def _parse() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--iterations", type=int, default=100)
-    parser.add_argument("--threads", type=int, default=None, help="BLAS/OpenMP threads (default: library default)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--cv-groups", default="task", choices=["task", "component"])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=_HelpFormatter)
+    parser.add_argument("--iterations", type=_positive, default=100, help="iterations of each learner")
+    parser.add_argument(
+        "--threads", type=_positive, default=None, help="BLAS/OpenMP threads; None keeps the library's default"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the source tasks, their data and the learners")
+    parser.add_argument(
+        "--cv-groups",
+        default="task",
+        choices=["task", "component"],
+        help="PDCV control variates: one per source task and target group, or the paper's one per component",
+    )
     parser.add_argument("--no-scaling", action="store_true", help="skip the n x M scaling sweep")
     return parser.parse_args()
 
@@ -131,7 +151,10 @@ def scaling_sweep(sources: TrajectoryDataset) -> None:
 
 def main() -> None:
     threads = ARGS.threads if ARGS.threads is not None else "default"
-    print(f"LQR transfer benchmark: {ARGS.iterations} iterations, BLAS threads = {threads}, cv_groups = {ARGS.cv_groups}")
+    print(
+        f"1-D LQG transfer benchmark ({ENV_ID}): {ARGS.iterations} iterations, BLAS threads = {threads}, "
+        f"cv_groups = {ARGS.cv_groups}"
+    )
     start = time.perf_counter()
     sources = paper_sources(seed=ARGS.seed)
     print(f"sources: {sources} collected in {time.perf_counter() - start:.2f} s")
@@ -146,7 +169,8 @@ def main() -> None:
     print(f"PDCV per iteration: train {1e3 * train_times.mean():.1f} ms, collect {1e3 * collect_times.mean():.1f} ms (mean)")
     print("\nPDCV estimator time along the run:")
     print(f"{'iteration':>9} {'n':>6} {'M':>5} {'train ms':>9} {'collect ms':>11}")
-    for k in sorted({0, 9, 24, 49, 74, len(pdcv_records) - 1}):
+    last = len(pdcv_records) - 1
+    for k in sorted({k for k in (0, 9, 24, 49, 74) if k < last} | {last}):
         n, m, train, collect = pdcv_records[k]
         print(f"{k + 1:>9} {n:>6} {m:>5} {1e3 * train:>9.1f} {1e3 * collect:>11.1f}")
     if not ARGS.no_scaling:

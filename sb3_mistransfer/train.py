@@ -3,8 +3,8 @@ Train MISGPOMDP with rl-baselines3-zoo: ``python -m sb3_mistransfer.train --algo
 
 Every ``rl_zoo3.train`` flag works (``-n``, ``--seed``, ``-f``, ``--eval-freq``, ``--n-eval-envs``, ``-params``,
 ``--tensorboard-log``, ``--progress``, ``-i``, ...); the algorithms ``mis_gpomdp`` and ``gpomdp`` are registered
-first and the ``mistransfer/*`` envs are imported. Without ``-conf``, ``zoo_configs/<algo>.yml`` of the source
-checkout (or of the current folder) is used. See ``docs/zoo.md``. Needs the ``zoo`` extra (``rl_zoo3``).
+first and the ``mistransfer/*`` envs are imported. Without ``-conf``, the package's own ``zoo_configs/<algo>.yml``
+is used (installed with the package). See ``docs/zoo.md``. Needs the ``zoo`` extra (``rl_zoo3``).
 """
 
 import sys

@@ -1,11 +1,11 @@
 # rl-zoo hyperparameters of the no-transfer baseline GPOMDP (MISGPOMDP with estimator GPOMDP: the last batch only,
 # leave-one-out optimal baseline):
-#   python -m sb3_mistransfer.train --algo gpomdp --env <id> -conf zoo_configs/gpomdp.yml
+#   python -m sb3_mistransfer.train --algo gpomdp --env <id>    (this file is the default config of --algo gpomdp)
 #
-# Numbers: Tirinzoni, Salvini & Restelli (ICML 2019), Section 6 and Appendix D, as summarised in SPEC §6
-# (Table 1): GPOMDP uses a fixed batch of 10 episodes in every experiment, with the same step size, optimizer,
-# features and initial parameters as the transfer runs of zoo_configs/mis_gpomdp.yml. sigma_pi^2 = 0.1 (the
-# LinearPolicy default), gamma from the env. n_timesteps: the same budgets as mis_gpomdp.yml.
+# Numbers: Tirinzoni, Salvini & Restelli (ICML 2019), Section 6, Table 1 and Appendix D: GPOMDP uses a fixed
+# batch of 10 episodes in every experiment, with the same step size, optimizer, features and initial parameters as
+# the transfer runs of mis_gpomdp.yml. sigma_pi^2 = 0.1 (the LinearPolicy default), gamma from the env.
+# n_timesteps: the same budgets as mis_gpomdp.yml.
 
 # LQG, Fig. 1 (left), Appendix D.1: SGD 1e-5, theta_0 = -0.1 (Fig. 1 right uses SGD 8e-6: -params learning_rate:8e-6).
 mistransfer/LQG1D-v0:

@@ -1,10 +1,10 @@
 # rl-zoo hyperparameters of MISGPOMDP with transfer from source tasks:
-#   python -m sb3_mistransfer.train --algo mis_gpomdp --env <id> -conf zoo_configs/mis_gpomdp.yml
+#   python -m sb3_mistransfer.train --algo mis_gpomdp --env <id>    (this file is the default config of --algo mis_gpomdp)
 #
-# Numbers: Tirinzoni, Salvini & Restelli (ICML 2019), Section 6 and Appendix D, as summarised in SPEC §6
-# (Table 1). All runs: linear-Gaussian policies with sigma_pi^2 = 0.1 (LinearPolicy's default log_std_init),
-# ideal (exact) transition models, gamma from the env (0.99, 0.99, 1.0). The paper re-samples the source tasks in
-# every run: `seed: null` draws the tasks (and collects the data) with the run's --seed; a fixed integer pins them.
+# Numbers: Tirinzoni, Salvini & Restelli (ICML 2019), Section 6, Table 1 and Appendix D. All runs: linear-Gaussian
+# policies with sigma_pi^2 = 0.1 (LinearPolicy's default log_std_init), ideal (exact) transition models, gamma from
+# the env (0.99, 0.99, 1.0). The paper re-samples the source tasks in every run: `seed: null` draws the tasks (and
+# collects the data) with the run's --seed; a fixed integer pins them.
 # Source datasets are built once per resolved spec and cached (see docs/zoo.md).
 #
 # The paper states its budgets only through the x-axes of its figures; n_timesteps below are of that order

@@ -42,6 +42,7 @@ import rl_zoo3.utils
 import optuna
 from rl_zoo3.exp_manager import ExperimentManager
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import ProgressBarCallback
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer.dataset import TrajectoryDataset
@@ -58,8 +59,22 @@ NO_TRANSFER_ESTIMATORS = ("GPOMDP", "REINFORCE")
 DATASET_FILE = "trajectories.npz"
 #: prefix of command-line overrides of nested ``sources`` keys (``-params sources.n_tasks:2``)
 SOURCES_OVERRIDE_PREFIX = "sources."
-#: folder holding ``mis_gpomdp.yml`` and ``gpomdp.yml`` in a source checkout
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "zoo_configs"
+#: the rl-zoo configs ``mis_gpomdp.yml`` and ``gpomdp.yml``: shipped in the package (``sb3_mistransfer/zoo_configs``)
+#: by a regular install, the top-level ``zoo_configs/`` of the source checkout for an editable or source install
+PACKAGED_CONFIG_DIR = Path(__file__).resolve().parents[1] / "zoo_configs"
+CHECKOUT_CONFIG_DIR = Path(__file__).resolve().parents[2] / "zoo_configs"
+
+
+def default_config(algo: str) -> Path | None:
+    """
+    :param algo: ``mis_gpomdp`` or ``gpomdp``
+    :return: the config ``python -m sb3_mistransfer.train`` uses without ``-conf`` (None if there is none)
+    """
+    for folder in (PACKAGED_CONFIG_DIR, CHECKOUT_CONFIG_DIR):
+        candidate = folder / f"{algo}.yml"
+        if candidate.is_file():
+            return candidate
+    return None
 
 
 def sample_mis_gpomdp_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
@@ -101,6 +116,18 @@ def _set_nested(target: dict[str, Any] | list[Any], path: Sequence[str], value: 
         node[int(last)] = value
     else:
         node[last] = value
+
+
+class _ProgressBar(ProgressBarCallback):
+    """
+    SB3's progress bar, safe to close when training never started: rl_zoo3 closes its first callback in a
+    ``finally`` block, which would otherwise replace the error that stopped training (say, a missing tensorboard)
+    with ``'ProgressBarCallback' object has no attribute 'pbar'``.
+    """
+
+    def _on_training_end(self) -> None:
+        if hasattr(self, "pbar"):
+            super()._on_training_end()
 
 
 class MisTransferExperimentManager(ExperimentManager):
@@ -189,6 +216,10 @@ class MisTransferExperimentManager(ExperimentManager):
         path = Path(self.trained_agent).parent / DATASET_FILE
         return TrajectoryDataset.load(path) if path.is_file() else None
 
+    def create_callbacks(self) -> None:
+        super().create_callbacks()
+        self.callbacks = [_ProgressBar() if type(callback) is ProgressBarCallback else callback for callback in self.callbacks]
+
     # -- saving -------------------------------------------------------------------------------------------------
 
     def save_trained_model(self, model: BaseAlgorithm) -> None:
@@ -220,16 +251,16 @@ def register() -> None:
 
 
 def _with_default_config(argv: list[str]) -> list[str]:
-    """Add ``-conf zoo_configs/<algo>.yml`` when no ``-conf`` is given and the file exists in the checkout."""
+    """Add ``-conf <the package's zoo_configs>/<algo>.yml`` when no ``-conf`` is given (see :func:`default_config`)."""
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--algo", default="ppo")
     parser.add_argument("-conf", "--conf-file", default=None)
     known, _ = parser.parse_known_args(argv)
     if known.conf_file is None and known.algo in ALGO_NAMES:
-        for folder in (Path.cwd() / "zoo_configs", CONFIG_DIR):
-            candidate = folder / f"{known.algo}.yml"
-            if candidate.is_file():
-                return [*argv, "-conf", str(candidate)]
+        config = default_config(known.algo)
+        if config is not None:
+            print(f"Using the default config {config} (-conf FILE to choose another)")
+            return [*argv, "-conf", str(config)]
     return argv
 
 
@@ -296,6 +327,7 @@ __all__ = [
     "ALGO_NAMES",
     "DATASET_FILE",
     "MisTransferExperimentManager",
+    "default_config",
     "enjoy",
     "register",
     "train",

@@ -1,5 +1,6 @@
 """End-to-end runs of ``python -m sb3_mistransfer.train`` / ``enjoy`` on every zoo config (in subprocesses)."""
 
+import configparser
 import importlib.util
 import subprocess
 import sys
@@ -8,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import zoo_testing
 from zoo_testing import CONFIG_DIR, ZooRun, run_all, run_folder
 
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset
@@ -91,6 +93,11 @@ def zoo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     broken["normalize"] = (
         "sb3_mistransfer.train",
         _train_args("gpomdp", LQG, 100, ["--eval-freq", "-1", "-params", "normalize:True"], folder="logs_normalize"),
+    )
+    # no -conf, and no zoo_configs/ in the working folder: the package's own config is used
+    trainings["default-config"] = (
+        "sb3_mistransfer.train",
+        ["--algo", "gpomdp", "--env", LQG, "-n", "100", "-f", "logs_default", "--eval-freq", "-1", "--num-threads", "1"],
     )
     cli = {"mis_gpomdp-lqg": trainings.pop("mis_gpomdp-lqg"), "broken-unknown-key": broken.pop("broken-unknown-key")}
     runs = run_all(cli, {**trainings, **broken}, work, cache)
@@ -243,12 +250,53 @@ def test_normalize_is_rejected_before_training(zoo: dict[str, Any]) -> None:
     assert not (zoo["work"] / "logs_normalize").exists()
 
 
+def test_the_default_config_is_the_packaged_one(zoo: dict[str, Any]) -> None:
+    run = _run(zoo, "default-config")
+    assert not (zoo["work"] / "zoo_configs").exists()
+    assert f"Using the default config {CONFIG_DIR / 'gpomdp.yml'}" in run.stdout
+    model = MISGPOMDP.load(run_folder(zoo["work"] / "logs_default", "gpomdp", LQG) / "mistransfer-LQG1D-v0.zip")
+    assert model.batch_episodes == 10 and model.lr_schedule(1.0) == pytest.approx(1e-5)  # gpomdp.yml's LQG entry
+
+
+#: runs the zoo's train with tensorboard unavailable (as with the zoo extra before it listed tensorboard)
+_WITHOUT_TENSORBOARD = """
+import sys
+sys.modules["tensorboard"] = sys.modules["torch.utils.tensorboard"] = None  # import fails as if not installed
+from sb3_mistransfer import train
+train.main(sys.argv[1:])
+"""
+
+
+def test_progress_bar_shows_the_real_import_error(tmp_path: Path) -> None:
+    args = _train_args("gpomdp", LQG, 100, ["--eval-freq", "-1", "--progress", "-tb", "tb"])
+    done = subprocess.run(
+        [sys.executable, "-c", _WITHOUT_TENSORBOARD, *args],
+        cwd=tmp_path,
+        env=zoo_testing.child_environment(tmp_path / "cache"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode != 0
+    assert "ImportError: Trying to log data to tensorboard but tensorboard is not installed" in done.stderr, done.stderr
+    assert "pbar" not in done.stderr
+
+
+def test_the_zoo_extra_has_tensorboard() -> None:
+    config = configparser.ConfigParser()
+    config.read(CONFIG_DIR.parent / "setup.cfg")
+    extra = {line.strip() for line in config["options.extras_require"]["zoo"].splitlines() if line.strip()}
+    assert {"tensorboard", "pyyaml", "requests"} <= extra and any(line.startswith("rl_zoo3") for line in extra)
+
+
 def test_core_does_not_import_rl_zoo3() -> None:
     code = (
         "import sys, sb3_mistransfer, sb3_mistransfer.zoo, sb3_mistransfer.zoo.sources, sb3_mistransfer.train, "
         "sb3_mistransfer.enjoy; sys.exit('rl_zoo3' in sys.modules)"
     )
-    assert subprocess.run([sys.executable, "-c", code], check=False, timeout=120).returncode == 0
+    environment = zoo_testing.child_environment(Path("unused"))
+    assert subprocess.run([sys.executable, "-c", code], env=environment, check=False, timeout=120).returncode == 0
 
 
 def test_nothing_leaked_into_the_test_process() -> None:

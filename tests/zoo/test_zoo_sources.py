@@ -248,7 +248,7 @@ def test_parse_kwargs_string() -> None:
 
 # -- the shipped configs ---------------------------------------------------------------------------------------
 
-#: SPEC §6 / Table 1 of the paper: optimizer, step, batches, source sizes per env
+#: Table 1 of the paper (Section 6, Appendix D): optimizer, step, batches, source sizes per env
 PAPER = {
     LQG: {
         "optimizer": "sgd",

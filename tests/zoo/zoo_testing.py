@@ -69,8 +69,16 @@ class ZooRun:
         return self
 
 
-def _environment(cache_dir: Path) -> dict[str, str]:
-    return {**os.environ, CACHE_ENV_VAR: str(cache_dir), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+def child_environment(cache_dir: Path) -> dict[str, str]:
+    # this checkout first: the children must run the code under test, not another install of the package
+    pythonpath = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
+    return {
+        **os.environ,
+        CACHE_ENV_VAR: str(cache_dir),
+        "PYTHONUNBUFFERED": "1",
+        "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": pythonpath,
+    }
 
 
 def run_module(module: str, args: Sequence[str], cwd: Path, cache_dir: Path) -> ZooRun:
@@ -79,7 +87,7 @@ def run_module(module: str, args: Sequence[str], cwd: Path, cache_dir: Path) -> 
     done = subprocess.run(
         [sys.executable, "-m", module, *args],
         cwd=cwd,
-        env=_environment(cache_dir),
+        env=child_environment(cache_dir),
         capture_output=True,
         text=True,
         timeout=TIMEOUT,
@@ -95,7 +103,7 @@ def run_in_one_process(jobs: dict[str, Job], cwd: Path, cache_dir: Path) -> dict
     done = subprocess.run(
         [sys.executable, "-c", _DRIVER, payload, str(report)],
         cwd=cwd,
-        env=_environment(cache_dir),
+        env=child_environment(cache_dir),
         capture_output=True,
         text=True,
         timeout=TIMEOUT,

@@ -1,4 +1,4 @@
-"""The cache contract of DESIGN: adding a target batch evaluates densities on the new rows only (known models)."""
+"""The cache contract of the buffer: adding a target batch evaluates densities on the new rows only (known models)."""
 
 import gymnasium as gym
 import numpy as np

@@ -113,7 +113,7 @@ def test_positions_are_deterministic_in_log_prob() -> None:
 def test_log_ratio_between_tasks_is_minus_the_kl() -> None:
     # On target data, log q_source - log q_target = -|Δf|² / (2 sd²) - Δf·noise / sd² per step (Δf: the
     # difference of the two deterministic velocity updates): the second term has conditional mean 0, so the
-    # residual below averages to 0 within its standard error. (SPEC: the average log-ratio is about -5 nats.)
+    # residual below averages to 0 within its standard error. (The average log-ratio is about -5 nats.)
     target, source = envs.CartPoleModel(), envs.CartPoleModel(0.9, 0.4)
     env = gym.make(CARTPOLE)
     rng = np.random.default_rng(0)

@@ -113,7 +113,7 @@ def test_step_histogram_matches_log_prob() -> None:
 
 
 def _velocity_rule(x: np.ndarray, u: np.ndarray, hole_size: float, friction: float) -> np.ndarray:
-    """SPEC §5 in terms of the ball speed: u < v_min short (-1), u <= v_max holed (0), else lost (-100)."""
+    """The reward in terms of the ball speed: u < v_min short (-1), u <= v_max holed (0), else lost (-100)."""
     d = 5.0 / 7.0 * friction * GRAVITY
     v_min = np.sqrt(2.0 * d * x)
     v_max = np.sqrt((2.0 * hole_size - BALL_RADIUS) ** 2 * GRAVITY / (2.0 * BALL_RADIUS) + v_min**2)

@@ -413,7 +413,7 @@ def lqg_gradient(theta: float, A: float, B: float, horizon: int, gamma: float, m
 
 
 def test_closed_form_gradient_matches_the_spec_reference() -> None:
-    # SPEC §5: T = 20, gamma = 0.99, sigma_pi^2 = 0.1, s_0 ~ U[-10, 10]: dJ/dtheta(-0.1) = -1320.3.
+    # Paper's LQR (Section 6.1, Table 1): T = 20, gamma = 0.99, sigma_pi^2 = 0.1, s_0 ~ U[-10, 10]: dJ/dtheta(-0.1) = -1320.3.
     assert lqg_gradient(-0.1, 1.0, 1.0, 20, 0.99, 100.0 / 3.0, 0.1) == pytest.approx(-1320.3, abs=0.05)
 
 
@@ -493,7 +493,7 @@ def test_estimators_are_unbiased_on_lqg(lqg_estimates: dict[str, np.ndarray], na
 
 
 def test_the_unbiasedness_test_has_power(lqg_estimates: dict[str, np.ndarray]) -> None:
-    # The in-sample fits are known to shrink the estimate towards zero (SPEC §2): the same check must see it.
+    # The in-sample fits are known to shrink the estimate towards zero: the same check must see it.
     assert _z_score(lqg_estimates["CV-insample"]) > 4.0
     assert _z_score(lqg_estimates["GPOMDP-insample"]) > 4.0
 

@@ -46,7 +46,7 @@ def test_per_component_control_variates_are_unbiased(problem: Problem) -> None:
 
 
 def test_insample_control_variates_are_biased_towards_zero(problem: Problem) -> None:
-    # Why cross-fitting is the default (SPEC §2): coefficients fitted on the averaged data shrink the estimate.
+    # Why cross-fitting is the default: coefficients fitted on the averaged data shrink the estimate.
     gradients = problem.gradients(["CV", "PDCV"], N_REPS, seed=1, cv_fit="insample", cv_groups="task")
     problem.model.cv_fit = "crossfit"
     for name, values in gradients.items():

@@ -11,16 +11,23 @@ It is the storage plus two caches, each with one job:
 
 Every estimator reads its data through this one path: the MIS estimators use all rows, GPOMDP and REINFORCE the
 rows of the last target batch.
+
+An optional cap (``max_trajectories``, ``max_components``) bounds the stored data: after each added component,
+whole components are evicted -- the learner's past target batches oldest first, then the other components in the
+order they were added, never the component just added -- and every cache shrinks with the storage (see
+:func:`~sb3_mistransfer.common.trajectory_storage.components_to_evict` for why the rule keeps the estimators
+unbiased).
 """
 
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
-from sb3_mistransfer.common.trajectory_storage import RewardFn, TrajectoryStorage
+from sb3_mistransfer.common.trajectory_storage import Eviction, RewardFn, TrajectoryStorage, validate_cap
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import log_balance_weights
 from sb3_mistransfer.models.base import TransitionModel
@@ -45,6 +52,8 @@ class TrajectoryBuffer(TrajectoryStorage):
     :param cv_groups: control-variate groups: ``"task"`` (one per source task, past target batches, current
         batch), ``"component"`` (one per component, the paper's literal choice) or ``"none"``
     :param initial_capacity: preallocated trajectories (the arrays double when full)
+    :param max_trajectories: keep at most this many trajectories (``None``: keep everything, as the paper)
+    :param max_components: keep at most this many components (``None``: keep everything)
     """
 
     def __init__(
@@ -59,9 +68,12 @@ class TrajectoryBuffer(TrajectoryStorage):
         target_reward_fn: RewardFn | None = None,
         cv_groups: CVGroups = "task",
         initial_capacity: int = 64,
+        max_trajectories: int | None = None,
+        max_components: int | None = None,
     ) -> None:
         if cv_groups not in CV_GROUPINGS:
             raise ValueError(f"unknown cv_groups {cv_groups!r}; expected one of {CV_GROUPINGS}")
+        self.max_trajectories, self.max_components = validate_cap(max_trajectories, max_components)
         super().__init__(horizon, obs_dim, action_dim, gamma, target_key, target_reward_fn, initial_capacity)
         self.cv_groups = cv_groups
         self.mixture: MixtureCache | None = None
@@ -88,6 +100,17 @@ class TrajectoryBuffer(TrajectoryStorage):
     def group_sizes(self) -> list[int]:
         return self._require_mixture().group_sizes
 
+    @property
+    def capped(self) -> bool:
+        """Whether a cap bounds the stored data."""
+        return self.max_trajectories is not None or self.max_components is not None
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the storage, the mixture cache and the current-policy cache."""
+        mixture = 0 if self.mixture is None else self.mixture.nbytes
+        return super().nbytes + mixture + self.policy_cache.nbytes
+
     def _require_mixture(self) -> MixtureCache:
         if self.mixture is None:
             raise ValueError("this buffer keeps no mixture cache (built without a target model for on-policy estimators)")
@@ -107,6 +130,8 @@ class TrajectoryBuffer(TrajectoryStorage):
                 f"dataset spaces (obs_dim {dataset.obs_dim}, action_dim {dataset.action_dim}) differ from the target's "
                 f"(obs_dim {self.obs_dim}, action_dim {self.action_dim})"
             )
+        evicted_before = self.n_evicted_components
+        added_before = self.n_components
         for j, meta in enumerate(dataset.components):
             rows = dataset.rows(j)
             recorded = meta.info.get("max_episode_steps")
@@ -130,6 +155,16 @@ class TrajectoryBuffer(TrajectoryStorage):
                 dataset.terminated[rows],
                 dataset.truncated[rows],
             )
+        evicted = self.n_evicted_components - evicted_before
+        if evicted:
+            # Only components of this dataset or older ones can have been evicted while adding it.
+            warnings.warn(
+                f"the cap (max_trajectories={self.max_trajectories}, max_components={self.max_components}) evicted "
+                f"{evicted} of {added_before + dataset.n_components} components while adding a dataset of "
+                f"{dataset.n_components}: {len(self)} trajectories in {self.n_components} components are kept "
+                "(oldest components first)",
+                stacklevel=2,
+            )
 
     def add_component(
         self,
@@ -143,19 +178,58 @@ class TrajectoryBuffer(TrajectoryStorage):
         truncated: np.ndarray,
     ) -> int:
         """
-        Append one component with its ``n_j`` trajectories and update every cache incrementally.
+        Append one component with its ``n_j`` trajectories and update every cache incrementally; with a cap, then
+        evict whole components until the cap holds (:meth:`enforce_cap`).
 
         Everything is validated and computed before the buffer changes, so a refused component leaves it intact.
 
-        :return: the new component's index
+        :return: the new component's index (after any eviction)
         """
         prepared = self.prepare(meta, observations, actions, rewards, next_observations, lengths, terminated, truncated)
+        if self.max_trajectories is not None and prepared.size > self.max_trajectories:
+            raise ValueError(
+                f"a component of {prepared.size} trajectories ({meta.env_id} {meta.task}, origin {meta.origin}) cannot "
+                f"be stored under max_trajectories={self.max_trajectories}"
+            )
         densities = None if self.mixture is None else self.mixture.prepare(prepared)
         record = self.commit(prepared)
         if self.mixture is not None:
             assert densities is not None
             self.mixture.commit(densities, record)
+        self.enforce_cap()
         return self.n_components - 1
+
+    # -- eviction -----------------------------------------------------------------------------------------------
+
+    def enforce_cap(self) -> list[int]:
+        """
+        Evict whole components until at most ``max_trajectories`` trajectories and ``max_components`` components
+        remain: the learner's past target batches oldest first, then the others in the order they were added; the
+        last component is kept. Called by :meth:`add_component`.
+
+        :return: the evicted components' indices before the eviction
+        """
+        evicted = self.components_over_cap(self.max_trajectories, self.max_components) if self.capped else []
+        if evicted:
+            self.evict(evicted)
+        return evicted
+
+    def evict(self, evicted: Sequence[int]) -> Eviction:
+        """
+        Remove whole components and shrink every cache with them (no recomputation of the kept data, except the
+        few rows where a log-space subtraction would lose precision).
+
+        Which components to remove is the caller's choice: to keep importance-sampling estimates unbiased it must
+        not depend on the removed or kept components' trajectories (see :meth:`enforce_cap` for the rule).
+
+        :param evicted: component indices (validated before anything changes)
+        :return: the removed component records and the mask of the kept rows
+        """
+        eviction = super().evict(list(evicted))
+        if self.mixture is not None:
+            self.mixture.evict(eviction)
+        self.policy_cache.evict(eviction.keep)
+        return eviction
 
     def set_target_model(self, model: TransitionModel) -> None:
         """

@@ -13,6 +13,14 @@ sums over steps ``<= t``, frozen after an episode's last step). The cache keeps,
 A component's terms never change once it exists (its n_j is fixed), so adding a component costs one new column
 for the old rows (one ``logaddexp`` each) and all components for the new rows; nothing is recomputed. The
 denominator is ``log sum_j n_j q_j = logaddexp(F, A_T + P_target)``, an O(N T) operation per query.
+
+Evicting components (:meth:`MixtureCache.evict`) drops their rows and subtracts their terms from the sums of the
+kept rows in log space (one policy evaluation of the evicted components on the kept rows; models are cached).
+A subtraction ``log(e^a - e^b)`` loses precision when the removed mass dominates the sum: its relative error is
+about the rounding of the terms times the condition number ``(kept + 2 removed) / kept`` of everything removed
+from that entry since it was last computed exactly. The cache tracks the removed mass per entry (allocated at the
+first eviction) and recomputes from the remaining components, exactly, only the rows where that number exceeds
+:data:`CONDITION_LIMIT`, so every entry stays within about ``1e-10`` relative of a fresh computation.
 """
 
 from collections.abc import Callable
@@ -22,7 +30,7 @@ from typing import Literal
 import numpy as np
 
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
-from sb3_mistransfer.common.trajectory_storage import PreparedComponent, StoredComponent, TrajectoryStorage
+from sb3_mistransfer.common.trajectory_storage import Eviction, PreparedComponent, StoredComponent, TrajectoryStorage
 from sb3_mistransfer.dataset import Component
 from sb3_mistransfer.estimators import mixture_control_variates
 from sb3_mistransfer.models.base import TransitionModel
@@ -30,6 +38,15 @@ from sb3_mistransfer.models.base import TransitionModel
 CVGroups = Literal["task", "component", "none"]
 CV_GROUPINGS = ("task", "component", "none")
 LogProb = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+Rows = slice | np.ndarray
+
+#: Largest condition number ``(kept + 2 removed) / kept`` an entry may reach through evictions before its row is
+#: recomputed exactly: with terms accurate to ~1e-13 relative (prefix sums of log-densities), 1e3 keeps every
+#: entry within ~1e-10 relative of a fresh computation.
+CONDITION_LIMIT = 1e3
+# log-sum arrays, their removed-mass twins and fill values of unused entries
+_LOG_SUMS = {"group_policy": "group_removed", "source_mixture": "source_removed", "target_policy_mixture": "target_removed"}
+_FILL = {"own_policy": 0.0, "model_prefix": 0.0} | dict.fromkeys([*_LOG_SUMS, *_LOG_SUMS.values()], -np.inf)
 
 
 @dataclass
@@ -80,6 +97,63 @@ def policy_prefix(
     return np.cumsum(per_step, axis=1)
 
 
+def log_subtract(log_total: np.ndarray, log_part: np.ndarray) -> np.ndarray:
+    """
+    ``log(exp(log_total) - exp(log_part))`` elementwise.
+
+    :param log_total: log of a sum of positive terms
+    :param log_part: log of the part to remove (``-inf``: nothing)
+    :return: the log of the remainder; NaN where ``log_part >= log_total`` (the remainder is below the rounding
+        of the inputs: the caller must recompute those entries)
+    """
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        gap = log_part - log_total
+        remainder = log_total + np.log(-np.expm1(np.minimum(gap, 0.0)))
+    return np.where(np.isneginf(log_part), log_total, np.where(gap < 0.0, remainder, np.nan))
+
+
+def ill_conditioned(log_value: np.ndarray, log_removed: np.ndarray, limit: float | None = None) -> np.ndarray:
+    """
+    Entries whose condition number ``(value + 2 removed) / value`` exceeds ``limit`` (or whose value is NaN).
+
+    :param log_value: log of the current sums
+    :param log_removed: log of the mass removed from them since they were last computed exactly
+    :param limit: largest acceptable condition number (default :data:`CONDITION_LIMIT`)
+    :return: boolean mask of the entries to recompute
+    """
+    limit = CONDITION_LIMIT if limit is None else limit
+    with np.errstate(invalid="ignore"):
+        excess = log_removed - log_value  # NaN where nothing was removed from an empty sum (-inf - -inf): fine
+        return np.isnan(log_value) | (excess > np.log(max(limit - 1.0, 1e-300) / 2.0))
+
+
+def _family_batches(comps: list[StoredComponent]) -> list[list[StoredComponent]]:
+    """Components grouped by density family (same features, std and action dimension), in order."""
+    by_family: dict[str, list[StoredComponent]] = {}
+    for comp in comps:
+        signature = repr((comp.family.feature_map.config(), comp.family.log_std.tobytes(), comp.family.action_dim))
+        by_family.setdefault(signature, []).append(comp)
+    return list(by_family.values())
+
+
+@dataclass
+class _TermSums:
+    """Log-sums of ``n_j exp(.)`` terms of some components on some rows: per group, target part, source part."""
+
+    groups: dict[int, np.ndarray]
+    target: np.ndarray | None
+    source: np.ndarray | None
+
+    def merge(self, other: "_TermSums") -> "_TermSums":
+        def combine(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
+            return b if a is None else a if b is None else np.logaddexp(a, b)
+
+        groups = dict(self.groups)
+        for group, part in other.groups.items():
+            groups[group] = part if group not in groups else np.logaddexp(groups[group], part)
+        return _TermSums(groups, combine(self.target, other.target), combine(self.source, other.source))
+
+
 class MixtureCache:
     """
     The caches above for one storage; every change of the storage goes through :meth:`prepare` / :meth:`commit`.
@@ -111,6 +185,8 @@ class MixtureCache:
         self._current_target_group: int | None = None
         self._arrays: dict[str, np.ndarray] = {}
         self._capacity = 0
+        self._tracks_removed = False  # removed-mass twins exist only once something was evicted
+        self.n_recomputed_rows = 0
         self._allocate(storage.capacity_for(0), n_groups=4, n_tasks=1)
         if storage.n:
             raise ValueError("a MixtureCache must be attached to an empty storage")
@@ -122,13 +198,16 @@ class MixtureCache:
     def _allocate(self, capacity: int, n_groups: int, n_tasks: int) -> None:
         horizon = self.storage.horizon
         old = self._arrays
-        arrays = {
-            "own_policy": np.zeros((capacity, horizon)),
-            "model_prefix": np.zeros((capacity, horizon, n_tasks)),
-            "group_policy": np.full((capacity, horizon, n_groups), -np.inf),
-            "source_mixture": np.full((capacity, horizon), -np.inf),
-            "target_policy_mixture": np.full((capacity, horizon), -np.inf),
+        shapes = {
+            "own_policy": (capacity, horizon),
+            "model_prefix": (capacity, horizon, n_tasks),
+            "group_policy": (capacity, horizon, n_groups),
+            "source_mixture": (capacity, horizon),
+            "target_policy_mixture": (capacity, horizon),
         }
+        if self._tracks_removed:
+            shapes |= {twin: shapes[key] for key, twin in _LOG_SUMS.items()}
+        arrays = {key: np.full(shape, _FILL[key]) for key, shape in shapes.items()}
         n = min(self.storage.n, self._capacity)
         for key, array in old.items():
             index = (slice(0, n), slice(None), *tuple(slice(0, s) for s in array.shape[2:]))
@@ -148,6 +227,14 @@ class MixtureCache:
 
     def view(self, key: str) -> np.ndarray:
         return self._arrays[key][: self.storage.n]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the cache arrays (allocated capacity) and the cached queries."""
+        queries = 0 if self._mixture is None else self._mixture.nbytes
+        if self._control_variates is not None:
+            queries += self._control_variates[0].nbytes
+        return sum(array.nbytes for array in self._arrays.values()) + queries
 
     # -- adding a component -------------------------------------------------------------------------------------
 
@@ -224,6 +311,7 @@ class MixtureCache:
             self._current_target_group = self._new_group(task_index, n_new)
             return self._current_target_group
         past = self._past_target_group
+        # The current group holds one component, so nothing was ever removed from it: its removed mass is nil.
         group_policy = self.view("group_policy")
         group_policy[:, :, past] = np.logaddexp(group_policy[:, :, past], group_policy[:, :, current])
         group_policy[:, :, current] = -np.inf
@@ -240,39 +328,176 @@ class MixtureCache:
         self._reserve()
         return len(self.group_sizes) - 1
 
-    def _accumulate(self, rows: slice, comps: list[StoredComponent]) -> None:
+    def _term_sums(self, rows: Rows, comps: list[StoredComponent]) -> list[_TermSums]:
         """
-        Add the policy part of ``rows`` under ``comps`` to the group, target and source mixtures (vectorised over
-        components sharing a density).
+        Log-sums of the terms ``n_j exp(Pi_j)`` (groups, target part) and ``n_j exp(L_j)`` (source part) of
+        ``comps`` on ``rows``, one :class:`_TermSums` per density family (vectorised over its components).
         """
         storage = self.storage
         obs, act, mask = storage.observations[rows], storage.actions[rows], storage.mask[rows]
-        by_family: dict[str, list[StoredComponent]] = {}
-        for comp in comps:
-            signature = repr((comp.family.feature_map.config(), comp.family.log_std.tobytes(), comp.family.action_dim))
-            by_family.setdefault(signature, []).append(comp)
-        arrays = self._arrays
-        for members in by_family.values():
+        sums = []
+        for members in _family_batches(comps):
             family = members[0].family
             per_step = family.log_prob_many(np.stack([c.params for c in members]), obs, act)  # (n, T, m)
             per_step[~mask] = 0.0
             log_weighted = np.cumsum(per_step, axis=1) + np.log([c.size for c in members])
             groups = np.array([c.group for c in members])
-            group_policy = arrays["group_policy"]
-            for group in np.unique(groups):
-                group_policy[rows, :, group] = np.logaddexp(
-                    group_policy[rows, :, group], np.logaddexp.reduce(log_weighted[:, :, groups == group], axis=2)
-                )
+            group_parts = {
+                int(group): np.logaddexp.reduce(log_weighted[:, :, groups == group], axis=2) for group in np.unique(groups)
+            }
             is_target = np.array([self.tasks[c.task_index].is_target for c in members])
-            if is_target.any():
-                target_part = np.logaddexp.reduce(log_weighted[:, :, is_target], axis=2)
-                arrays["target_policy_mixture"][rows] = np.logaddexp(arrays["target_policy_mixture"][rows], target_part)
+            target = np.logaddexp.reduce(log_weighted[:, :, is_target], axis=2) if is_target.any() else None
+            source = None
             if (~is_target).any():
                 tasks = np.array([c.task_index for c in members])[~is_target]
-                full = log_weighted[:, :, ~is_target] + arrays["model_prefix"][rows][:, :, tasks]
-                arrays["source_mixture"][rows] = np.logaddexp(
-                    arrays["source_mixture"][rows], np.logaddexp.reduce(full, axis=2)
-                )
+                full = log_weighted[:, :, ~is_target] + self._arrays["model_prefix"][rows][:, :, tasks]
+                source = np.logaddexp.reduce(full, axis=2)
+            sums.append(_TermSums(group_parts, target, source))
+        return sums
+
+    def _accumulate(self, rows: Rows, comps: list[StoredComponent]) -> None:
+        """Add the terms of ``comps`` on ``rows`` to the group, target and source mixtures."""
+        arrays = self._arrays
+        for sums in self._term_sums(rows, comps):
+            group_policy = arrays["group_policy"]
+            for group, part in sums.groups.items():
+                group_policy[rows, :, group] = np.logaddexp(group_policy[rows, :, group], part)
+            if sums.target is not None:
+                arrays["target_policy_mixture"][rows] = np.logaddexp(arrays["target_policy_mixture"][rows], sums.target)
+            if sums.source is not None:
+                arrays["source_mixture"][rows] = np.logaddexp(arrays["source_mixture"][rows], sums.source)
+
+    # -- eviction -----------------------------------------------------------------------------------------------
+
+    def evict(self, eviction: Eviction) -> None:
+        """
+        Follow an eviction of the storage (:meth:`TrajectoryStorage.evict`, already applied): drop the removed
+        rows, subtract the removed components' terms from the kept rows, drop emptied control-variate groups and
+        recompute exactly the rows whose subtraction was ill-conditioned.
+
+        :param eviction: the storage's record of the eviction
+        """
+        removed, keep = eviction.removed, eviction.keep
+        if not removed:
+            return
+        if not self._tracks_removed:
+            self._tracks_removed = True
+            for key, twin in _LOG_SUMS.items():
+                self._arrays[twin] = np.full(self._arrays[key].shape, -np.inf)
+        self._compact_rows(keep)
+        for comp in removed:
+            self.group_sizes[comp.group] -= comp.size
+        emptied = sorted({comp.group for comp in removed if self.group_sizes[comp.group] == 0})
+        rows = slice(0, self.storage.n)
+        if self.storage.n:
+            terms = _TermSums({}, None, None)
+            for sums in self._term_sums(rows, removed):
+                terms = terms.merge(sums)
+            for group, part in terms.groups.items():
+                if group not in emptied:
+                    self._subtract("group_policy", (rows, slice(None), group), part)
+            if terms.target is not None:
+                self._subtract("target_policy_mixture", rows, terms.target)
+            if terms.source is not None:
+                self._subtract("source_mixture", rows, terms.source)
+        self._drop_groups(emptied)
+        self._restore_current_target_group()
+        self._order_groups_as_built()
+        self._recompute_ill_conditioned_rows()
+        self._forget_queries()
+
+    def _compact_rows(self, keep: np.ndarray) -> None:
+        n_old, n_kept = keep.shape[0], int(np.count_nonzero(keep))
+        for key, array in self._arrays.items():
+            array[:n_kept] = array[:n_old][keep]
+            array[n_kept:n_old] = _FILL[key]
+
+    def _subtract(self, key: str, index: Rows | tuple[Rows, slice, int], log_part: np.ndarray) -> None:
+        array, removed = self._arrays[key], self._arrays[_LOG_SUMS[key]]
+        array[index] = log_subtract(array[index], log_part)
+        removed[index] = np.logaddexp(removed[index], log_part)
+
+    def _drop_groups(self, emptied: list[int]) -> None:
+        """Remove the columns of emptied control-variate groups and renumber the others."""
+        if emptied:
+            self._select_groups([g for g in range(len(self.group_sizes)) if g not in set(emptied)])
+
+    def _order_groups_as_built(self) -> None:
+        """
+        Order the ``cv_groups="task"`` columns as a buffer built from the kept components would (groups appear with
+        the first source component of their task, "past batches" with the first target-task component, "current
+        batch" with the second), so both feed the regressions identical designs.
+        """
+        if self.cv_groups != "task":
+            return
+        first: dict[int, int] = {}
+        target_positions = []
+        for position, comp in enumerate(self.storage.components):
+            first.setdefault(comp.group, position)
+            if self.tasks[comp.task_index].is_target:
+                target_positions.append(position)
+        if self._past_target_group is not None and self._current_target_group is not None:
+            first[self._past_target_group], first[self._current_target_group] = target_positions[0], target_positions[1]
+        order = sorted(range(len(self.group_sizes)), key=lambda g: first[g])
+        if order != list(range(len(order))):
+            self._select_groups(order)
+
+    def _select_groups(self, kept: list[int]) -> None:
+        """Keep the control-variate groups ``kept``, in that order, and renumber everything that refers to them."""
+        remap = {old: new for new, old in enumerate(kept)}
+        n = self.storage.n
+        for key in ("group_policy", "group_removed"):
+            columns = self._arrays[key]
+            columns[:n, :, : len(kept)] = columns[:n, :, kept]
+            columns[:n, :, len(kept) :] = -np.inf
+        self.group_sizes = [self.group_sizes[g] for g in kept]
+        self.group_tasks = [self.group_tasks[g] for g in kept]
+        for comp in self.storage.components:
+            comp.group = remap[comp.group]
+        self._task_groups = {task: remap[g] for task, g in self._task_groups.items() if g in remap}
+        past, current = self._past_target_group, self._current_target_group
+        self._past_target_group = None if past is None else remap.get(past)
+        self._current_target_group = None if current is None else remap.get(current)
+
+    def _restore_current_target_group(self) -> None:
+        """
+        With ``cv_groups="task"``, keep the newest target-task component as the "current batch" group and the
+        others as "past batches" (as a fresh buffer would group the kept components) after the current one left.
+        """
+        if self.cv_groups != "task" or self._current_target_group is not None or self._past_target_group is None:
+            return
+        past = self._past_target_group
+        members = [c for c in self.storage.components if c.group == past]
+        newest = members[-1]
+        if len(members) == 1:
+            self._current_target_group, self._past_target_group = past, None
+            return
+        rows = slice(0, self.storage.n)
+        (sums,) = self._term_sums(rows, [newest])
+        part = sums.groups[past]
+        self.group_sizes[past] -= newest.size
+        self._subtract("group_policy", (rows, slice(None), past), part)
+        current = self._new_group(newest.task_index, newest.size)
+        self._arrays["group_policy"][rows, :, current] = part
+        self._arrays["group_removed"][rows, :, current] = -np.inf
+        newest.group = current
+        self._current_target_group = current
+
+    def _recompute_ill_conditioned_rows(self) -> None:
+        n = self.storage.n
+        arrays = self._arrays
+        bad = np.zeros(n, dtype=bool)
+        for key, twin in _LOG_SUMS.items():
+            flags = ill_conditioned(arrays[key][:n], arrays[twin][:n])
+            bad |= flags.reshape(n, -1).any(axis=1) if flags.size else False
+        rows = np.flatnonzero(bad)
+        if rows.size == 0:
+            return
+        for key, twin in _LOG_SUMS.items():
+            arrays[key][rows] = -np.inf
+            arrays[twin][rows] = -np.inf
+        self._accumulate(rows, self.storage.components)
+        self.n_recomputed_rows += int(rows.size)
 
     # -- target model -------------------------------------------------------------------------------------------
 

@@ -11,8 +11,9 @@ class CurrentPolicyCache:
     """
     Policy prefix log-density ``(n, T)`` and cumulative scores ``(n, T, d)`` of a row range at given parameters.
 
-    Rows appended after a query are evaluated incrementally at the same parameters; any other change (new
-    parameters, another row range, an eviction) recomputes.
+    Rows appended after a query are evaluated incrementally at the same parameters; an eviction compacts the
+    cached rows (:meth:`evict`, called by the buffer); any other change (new parameters, another row range)
+    recomputes.
 
     :param storage: the trajectories
     """
@@ -27,6 +28,30 @@ class CurrentPolicyCache:
 
     def clear(self) -> None:
         self._key = None
+
+    @property
+    def nbytes(self) -> int:
+        return int(self._prefix.nbytes + self._scores.nbytes)
+
+    def evict(self, keep: np.ndarray) -> None:
+        """
+        Drop the cached rows of evicted trajectories, after the storage compacted its arrays.
+
+        The kept rows of a cached contiguous range stay contiguous, so the cache stays valid for the same
+        parameters (without this, an eviction followed by as many new rows would return stale rows).
+
+        :param keep: ``(N_old,)`` mask of the rows the storage kept
+        """
+        if self._key is None:
+            return
+        if self._stop > keep.shape[0]:
+            self.clear()
+            return
+        kept = keep[self._start : self._stop]
+        self._prefix = self._prefix[kept]
+        self._scores = self._scores[kept]
+        self._start = int(np.count_nonzero(keep[: self._start]))
+        self._stop = self._start + int(np.count_nonzero(kept))
 
     @staticmethod
     def _signature(family: LinearGaussianFamily, params: np.ndarray) -> str:

@@ -3,9 +3,13 @@ TrajectoryStorage: the trajectories a learner holds, padded to the target horizo
 
 Storage only: no densities are evaluated here (the mixture caches live in :mod:`sb3_mistransfer.common.mixture_cache`).
 Rows are appended one component at a time and can be evicted by whole components; arrays double when full.
+
+Eviction (an opt-in cap on the stored data) follows a rule that looks only at the order in which components were
+added and at their metadata (origin, task, size), never at their trajectories, rewards or weights: see
+:func:`components_to_evict`.
 """
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,6 +69,80 @@ class PreparedComponent:
         return self.task_index == 0
 
 
+@dataclass
+class Eviction:
+    """What an eviction removed: the records of the removed components and the ``(N_old,)`` mask of kept rows."""
+
+    removed: list[StoredComponent]
+    keep: np.ndarray
+
+
+def validate_cap(max_trajectories: Any, max_components: Any) -> tuple[int | None, int | None]:
+    """
+    Check the optional caps on the stored data.
+
+    :param max_trajectories: at most this many stored trajectories (``None``: no limit)
+    :param max_components: at most this many stored components (``None``: no limit)
+    :return: the caps as ints (or ``None``)
+    :raises ValueError: for a cap that is not a positive integer
+    """
+    caps: list[int | None] = []
+    for name, value in (("max_trajectories", max_trajectories), ("max_components", max_components)):
+        if value is None:
+            caps.append(None)
+            continue
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float, np.integer, np.floating))
+            or not np.isfinite(value)
+            or value != int(value)
+            or value < 1
+        ):
+            raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+        caps.append(int(value))
+    return caps[0], caps[1]
+
+
+def components_to_evict(
+    sizes: Sequence[int], is_target_batch: Sequence[bool], max_trajectories: int | None, max_components: int | None
+) -> list[int]:
+    """
+    The eviction rule: which whole components to remove so that the caps hold again.
+
+    Candidates, in order: the learner's past target batches (components of the target task collected by a
+    learner, ``origin="target"``), oldest first; then every other component (sources), in the order they were
+    added; last the newest target batch, so that it goes only if nothing else can make room (it is the "current
+    batch" of GPOMDP/REINFORCE and of the control variates). The last component (the one just added) is never a
+    candidate. The shortest prefix of the candidates whose removal satisfies both caps is evicted.
+
+    The rule reads only the order of the components, their origin/task and their sizes -- metadata fixed before
+    a component's trajectories are drawn -- so the kept components are a data-independent selection and every
+    importance-sampling estimator on them stays unbiased (a rule based on the components' own trajectories,
+    such as their share of the weight mass, selects samples and biases the estimates).
+
+    :param sizes: trajectories per component, in storage order
+    :param is_target_batch: whether each component is a learner's target batch
+    :param max_trajectories: cap on the number of trajectories (``None``: none)
+    :param max_components: cap on the number of components (``None``: none)
+    :return: component indices to evict, in eviction order
+    """
+    n_components = len(sizes)
+    n = int(sum(sizes))
+    batches = [j for j in range(n_components - 1) if is_target_batch[j]]
+    newest_batch = batches[-1:] if n_components and not is_target_batch[-1] else []
+    candidates = [j for j in batches if j not in newest_batch]
+    candidates += [j for j in range(n_components - 1) if not is_target_batch[j]] + newest_batch
+    evicted: list[int] = []
+    for j in candidates:
+        too_many_rows = max_trajectories is not None and n > max_trajectories
+        too_many_components = max_components is not None and n_components - len(evicted) > max_components
+        if not (too_many_rows or too_many_components):
+            break
+        evicted.append(j)
+        n -= int(sizes[j])
+    return evicted
+
+
 class TrajectoryStorage:
     """
     Padded ``(N, T, ...)`` arrays of every stored trajectory, with masks, component and task bookkeeping.
@@ -101,6 +179,8 @@ class TrajectoryStorage:
         self.task_keys: list[str] = [target_key]
         self.components: list[StoredComponent] = []
         self.n = 0
+        self.n_evicted_trajectories = 0
+        self.n_evicted_components = 0
         self._discounts = self.gamma ** np.arange(self.horizon)
         self._arrays: dict[str, np.ndarray] = {}
         self._capacity = 0
@@ -137,6 +217,11 @@ class TrajectoryStorage:
 
     def view(self, key: str) -> np.ndarray:
         return self._arrays[key][: self.n]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the storage arrays (allocated capacity, not only the used rows)."""
+        return sum(array.nbytes for array in self._arrays.values())
 
     @property
     def observations(self) -> np.ndarray:
@@ -311,6 +396,20 @@ class TrajectoryStorage:
 
     # -- eviction -----------------------------------------------------------------------------------------------
 
+    def components_over_cap(self, max_trajectories: int | None, max_components: int | None) -> list[int]:
+        """
+        The components to evict so that the storage holds at most ``max_trajectories`` trajectories and
+        ``max_components`` components (see :func:`components_to_evict` for the rule).
+
+        :return: component indices, in eviction order
+        """
+        return components_to_evict(
+            [c.size for c in self.components],
+            [c.task_index == 0 and c.meta.origin == "target" for c in self.components],
+            max_trajectories,
+            max_components,
+        )
+
     def keep_rows_mask(self, evicted: list[int]) -> np.ndarray:
         """:return: ``(N,)`` True for the rows that survive evicting the given components."""
         keep = np.ones(self.n, dtype=bool)
@@ -318,20 +417,41 @@ class TrajectoryStorage:
             keep[self.components[j].rows] = False
         return keep
 
-    def evict(self, evicted: list[int]) -> np.ndarray:
+    def check_eviction(self, evicted: Sequence[int]) -> list[int]:
         """
-        Remove whole components; the others keep their order and are renumbered.
+        :param evicted: component indices
+        :return: the indices as sorted Python ints
+        :raises ValueError: for indices that are not integers, out of range or repeated
+        """
+        indices = []
+        for j in evicted:
+            if isinstance(j, bool) or not isinstance(j, (int, np.integer)):
+                raise ValueError(f"component indices to evict must be integers, got {j!r}")
+            if not 0 <= int(j) < len(self.components):
+                raise ValueError(f"cannot evict component {int(j)}: the storage holds {len(self.components)} components")
+            indices.append(int(j))
+        if len(set(indices)) != len(indices):
+            raise ValueError(f"component indices to evict are repeated: {sorted(indices)}")
+        return sorted(indices)
+
+    def evict(self, evicted: Sequence[int]) -> Eviction:
+        """
+        Remove whole components and compact the arrays; the others keep their order and are renumbered.
 
         :param evicted: component indices
-        :return: ``(N_old,)`` mask of the rows that were kept
+        :return: the removed records and the ``(N_old,)`` mask of the kept rows
         """
-        keep = self.keep_rows_mask(evicted)
+        indices = self.check_eviction(evicted)
+        keep = self.keep_rows_mask(indices)
         n_kept = int(keep.sum())
-        for key in (*_STEP_ARRAYS, *_ROW_ARRAYS):
-            array = self._arrays[key]
-            array[:n_kept] = array[: self.n][keep]
-            array[n_kept : self.n] = 0
-        survivors = [c for j, c in enumerate(self.components) if j not in set(evicted)]
+        if indices:
+            for key in (*_STEP_ARRAYS, *_ROW_ARRAYS):
+                array = self._arrays[key]
+                array[:n_kept] = array[: self.n][keep]
+                array[n_kept : self.n] = 0
+        removed_set = set(indices)
+        removed = [self.components[j] for j in indices]
+        survivors = [c for j, c in enumerate(self.components) if j not in removed_set]
         start = 0
         for index, comp in enumerate(survivors):
             comp.rows = slice(start, start + comp.size)
@@ -339,7 +459,9 @@ class TrajectoryStorage:
             start = comp.rows.stop
         self.components = survivors
         self.n = n_kept
-        return keep
+        self.n_evicted_trajectories += sum(c.size for c in removed)
+        self.n_evicted_components += len(removed)
+        return Eviction(removed, keep)
 
     # -- export -------------------------------------------------------------------------------------------------
 

@@ -6,6 +6,7 @@ import numpy as np
 import torch as th
 
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
+from sb3_mistransfer.common.trajectory_storage import validate_cap
 from sb3_mistransfer.estimators import ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.models import make_model_estimator
 
@@ -46,6 +47,22 @@ def _positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+def _validate_cap(model: "MISGPOMDP") -> None:
+    """The cap on the stored data must hold at least the largest batch an iteration can collect (never evicted)."""
+    model.max_trajectories, model.max_components = validate_cap(model.max_trajectories, model.max_components)
+    if model.max_trajectories is None:
+        return
+    if model.adaptive_batch:
+        largest, source = max(model.n_min, int(np.ceil(model.ess_min))), f"max(n_min={model.n_min}, ess_min={model.ess_min})"
+    else:
+        largest, source = model.batch_episodes, f"batch_episodes={model.batch_episodes}"
+    if model.max_trajectories < largest:
+        raise ValueError(
+            f"max_trajectories={model.max_trajectories} is smaller than the largest batch an iteration can collect "
+            f"({source} = {largest}); the current batch is never evicted"
+        )
+
+
 def validate_hyperparameters(model: "MISGPOMDP") -> None:
     """
     Check every hyper-parameter of ``model`` and normalise names in place (estimator, optimizer).
@@ -74,6 +91,7 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
         raise ValueError(f"unknown cv_fit {model.cv_fit!r}; expected one of {CV_FITS}")
     if model.cv_groups not in CV_GROUPINGS:
         raise ValueError(f"unknown cv_groups {model.cv_groups!r}; expected one of {CV_GROUPINGS}")
+    _validate_cap(model)
     if model.baseline not in BASELINES:
         raise ValueError(f"unknown baseline {model.baseline!r}; expected one of {BASELINES}")
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).

@@ -72,6 +72,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
     :param cv_groups: mixture control variates per "task" (source tasks, past target batches, current batch),
         per "component" (the paper's literal choice, one per batch) or "none" (only the baseline column)
     :param baseline: optimal-baseline fit of GPOMDP/REINFORCE: "loo" (leave-one-out, unbiased), "insample", "none"
+    :param max_trajectories: keep at most this many trajectories (``None``: keep everything, as the paper). After
+        each added batch, whole components are evicted: past target batches oldest first, then source components
+        in the order they were given; the current batch is always kept. The rule never looks at returns or
+        weights, so every estimator stays unbiased; it bounds memory and the cost per iteration
+    :param max_components: keep at most this many components (batches and source components); ``None``: all
     :param gamma: discount factor; ``None`` takes the env's ``gamma`` attribute (0.99 if it has none)
     :param horizon: episode horizon T; ``None`` takes the env's ``max_episode_steps``
     :param stats_window_size: window of the rollout statistics
@@ -106,6 +111,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         cv_folds: int = 5,
         cv_groups: str = "task",
         baseline: str = "loo",
+        max_trajectories: int | None = None,
+        max_components: int | None = None,
         gamma: float | None = None,
         horizon: int | None = None,
         stats_window_size: int = 100,
@@ -158,6 +165,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.cv_folds = cv_folds
         self.cv_groups = cv_groups
         self.baseline = baseline
+        self.max_trajectories = max_trajectories
+        self.max_components = max_components
         self._gamma_from_env = gamma is None
         self.horizon = horizon
         if _init_setup_model:
@@ -279,6 +288,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
             model_resolver=self._resolve_model,
             target_reward_fn=target.reward_fn,
             cv_groups=self.cv_groups,  # type: ignore[arg-type]
+            max_trajectories=self.max_trajectories,
+            max_components=self.max_components,
         )
 
     def _resolve_model(self, component: Component) -> TransitionModel:
@@ -492,6 +503,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.logger.record("train/grad_norm", float(np.linalg.norm(gradient)))
         self.logger.record("train/n_trajectories", len(buffer))
         self.logger.record("train/n_components", buffer.n_components)
+        if buffer.capped:
+            self.logger.record("train/n_evicted", buffer.n_evicted_trajectories)
+            self.logger.record("train/n_evicted_components", buffer.n_evicted_components)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if theta.shape[0] <= 10:
             for k, value in enumerate(theta):

@@ -12,12 +12,15 @@ memory is measured alone.
 
 Prints, per configuration, the mean time of an iteration (collect + store + evict + gradient step) and of its
 gradient step around iteration 100 and at the end, their ratio (flat: about 1), the stored data, the bytes held by
-the buffer and the process's resident memory at iteration 100 and at the end.
+the buffer and the process's resident memory at iteration 100 and at the end. Times are CPU times of the
+process with single-threaded BLAS (``--threads``), which a busy machine disturbs far less than wall-clock times;
+the whole-run wall time is printed too.
 """
 
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -33,8 +36,9 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--iterations", type=int, default=1000)
     parser.add_argument("--max-trajectories", type=int, default=1000, help="cap of the capped run (default 1000)")
     parser.add_argument("--max-components", type=int, default=None, help="component cap of the capped run")
-    parser.add_argument("--window", type=int, default=20, help="iterations averaged at each measurement point")
+    parser.add_argument("--window", type=int, default=50, help="iterations summarised at each measurement point")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads of each run (default 1)")
     parser.add_argument("--single", choices=["uncapped", "capped"], help=argparse.SUPPRESS)
     return parser.parse_args()
 
@@ -76,9 +80,9 @@ def run_single(args: argparse.Namespace) -> dict[str, Any]:
     train = model.train
 
     def timed_train() -> None:
-        start = time.perf_counter()
+        start = time.process_time()
         train()
-        records[-1]["train"] = time.perf_counter() - start
+        records[-1]["train"] = time.process_time() - start
 
     class Recorder(BaseCallback):
         """Times whole iterations (rollout start to rollout start) and stops after ``args.iterations``."""
@@ -88,7 +92,7 @@ def run_single(args: argparse.Namespace) -> dict[str, Any]:
             self.last_start: float | None = None
 
         def _on_rollout_start(self) -> None:
-            now = time.perf_counter()
+            now = time.process_time()
             if self.last_start is not None:
                 records[-1]["iteration"] = now - self.last_start
             self.last_start = now
@@ -103,13 +107,14 @@ def run_single(args: argparse.Namespace) -> dict[str, Any]:
             return len(records) < args.iterations
 
     model.train = timed_train  # type: ignore[method-assign]
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=10**9, callback=Recorder())
-    total = time.perf_counter() - start
+    total, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     recomputed = 0 if buffer.mixture is None else buffer.mixture.n_recomputed_rows
     return {
         "records": records,
         "total": total,
+        "cpu": cpu,
         "memory": memory,
         "evicted": buffer.n_evicted_components,
         "recomputed_rows": recomputed,
@@ -117,8 +122,9 @@ def run_single(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def window(records: list[dict[str, float]], end: int, size: int, key: str) -> float:
+    """Median of ``key`` over the ``size`` iterations ending at ``end`` (robust to other processes' bursts)."""
     values = [r[key] for r in records[max(0, end - size) : end] if key in r]
-    return sum(values) / len(values) if values else float("nan")
+    return statistics.median(values) if values else float("nan")
 
 
 def main() -> None:
@@ -129,11 +135,16 @@ def main() -> None:
     cap = f"max_trajectories={args.max_trajectories}" + (
         f", max_components={args.max_components}" if args.max_components is not None else ""
     )
-    print(f"Bounded cost benchmark: PDCV, paper LQG sources, {args.iterations} iterations; capped run: {cap}")
+    print(
+        f"Bounded cost benchmark: PDCV, paper LQG sources, {args.iterations} iterations; capped run: {cap}; "
+        f"BLAS threads {args.threads}; median CPU ms over the {args.window} iterations up to each point"
+    )
     results = {}
+    threads = {name: str(args.threads) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     for name in ("uncapped", "capped"):
         command = [sys.executable, __file__, "--single", name, *sys.argv[1:]]
-        output = subprocess.run(command, check=True, capture_output=True, text=True, cwd=ROOT).stdout
+        environment = {**os.environ, **threads}
+        output = subprocess.run(command, check=True, capture_output=True, text=True, cwd=ROOT, env=environment).stdout
         results[name] = json.loads(output.strip().splitlines()[-1])
     early, late, size = min(100, args.iterations), args.iterations, args.window
     print(
@@ -154,16 +165,16 @@ def main() -> None:
         records = result["records"]
         growth = window(records, late, size, "iteration") / window(records, early, size, "iteration")
         print(
-            f"{name}: {result['total']:.1f} s in total; time per iteration at {late} / at {early} = {growth:.2f}; "
+            f"{name}: {result['total']:.1f} s wall in total; CPU time per iteration at {late} / at {early} = {growth:.2f}; "
             f"{result['evicted']} components evicted, {result['recomputed_rows']} rows recomputed exactly"
         )
-    ratio = results["uncapped"]["total"] / results["capped"]["total"]
+    ratio = results["uncapped"]["cpu"] / results["capped"]["cpu"]
     late_ratio = window(results["uncapped"]["records"], late, size, "iteration") / window(
         results["capped"]["records"], late, size, "iteration"
     )
     memory_ratio = results["uncapped"]["memory"][f"buffer_bytes_{late}"] / results["capped"]["memory"][f"buffer_bytes_{late}"]
     print(
-        f"uncapped / capped: whole run {ratio:.2f}x, iteration {late} {late_ratio:.2f}x, buffer memory at {late} "
+        f"uncapped / capped: whole run {ratio:.2f}x (CPU), iteration {late} {late_ratio:.2f}x, buffer memory at {late} "
         f"{memory_ratio:.2f}x"
     )
 

@@ -19,7 +19,6 @@ from test_buffer import (
     THETA,
     World,
     add,
-    assert_columns_match,
     assert_unchanged,
     check_against_brute_force,
     current_family,
@@ -116,7 +115,9 @@ def assert_same_estimates(buffer: TrajectoryBuffer, fresh: TrajectoryBuffer, the
     np.testing.assert_allclose(buffer.log_mis_weights(family, theta), fresh.log_mis_weights(family, theta), rtol=0, atol=1e-9)
     psi, alpha = buffer.control_variates()
     fresh_psi, fresh_alpha = fresh.control_variates()
-    assert_columns_match(psi, alpha, fresh_psi, fresh_alpha)
+    # Column for column: the regressions see the same design as a fresh buffer's (order matters in near-ties).
+    np.testing.assert_allclose(alpha, fresh_alpha, rtol=1e-15)
+    np.testing.assert_allclose(psi, fresh_psi, rtol=1e-9, atol=1e-9)
     for name in ESTIMATORS:
         settings = EstimatorSettings(name, cv_folds=2)
         weights = importance_weights(settings, buffer, family, theta)

@@ -30,7 +30,13 @@ from typing import Literal
 import numpy as np
 
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
-from sb3_mistransfer.common.trajectory_storage import Eviction, PreparedComponent, StoredComponent, TrajectoryStorage
+from sb3_mistransfer.common.trajectory_storage import (
+    Eviction,
+    PreparedComponent,
+    StoredComponent,
+    TrajectoryStorage,
+    compact_rows,
+)
 from sb3_mistransfer.dataset import Component
 from sb3_mistransfer.estimators import mixture_control_variates
 from sb3_mistransfer.models.base import TransitionModel
@@ -95,6 +101,21 @@ def policy_prefix(
     per_step = np.zeros(mask.shape)
     per_step[mask] = family.log_prob(params, obs[mask], act[mask])
     return np.cumsum(per_step, axis=1)
+
+
+def log_sum_exp(values: np.ndarray) -> np.ndarray:
+    """
+    ``log sum exp`` over the last axis, shifted by the maximum (3x faster than ``np.logaddexp.reduce``).
+
+    :param values: log-terms ``(..., m)``, finite or ``-inf``
+    :return: ``(...)``; ``-inf`` where every term is ``-inf``
+    """
+    if values.shape[-1] == 1:
+        return values[..., 0].copy()
+    peak = values.max(axis=-1)
+    shift = np.where(np.isfinite(peak), peak, 0.0)
+    with np.errstate(divide="ignore"):
+        return shift + np.log(np.sum(np.exp(values - shift[..., None]), axis=-1))
 
 
 def log_subtract(log_total: np.ndarray, log_part: np.ndarray) -> np.ndarray:
@@ -186,6 +207,7 @@ class MixtureCache:
         self._arrays: dict[str, np.ndarray] = {}
         self._capacity = 0
         self._tracks_removed = False  # removed-mass twins exist only once something was evicted
+        self._ill_rows = np.zeros(0, dtype=bool)  # rows to recompute after the eviction under way
         self.n_recomputed_rows = 0
         self._allocate(storage.capacity_for(0), n_groups=4, n_tasks=1)
         if storage.n:
@@ -342,16 +364,13 @@ class MixtureCache:
             per_step[~mask] = 0.0
             log_weighted = np.cumsum(per_step, axis=1) + np.log([c.size for c in members])
             groups = np.array([c.group for c in members])
-            group_parts = {
-                int(group): np.logaddexp.reduce(log_weighted[:, :, groups == group], axis=2) for group in np.unique(groups)
-            }
+            group_parts = {int(group): log_sum_exp(log_weighted[:, :, groups == group]) for group in np.unique(groups)}
             is_target = np.array([self.tasks[c.task_index].is_target for c in members])
-            target = np.logaddexp.reduce(log_weighted[:, :, is_target], axis=2) if is_target.any() else None
+            target = log_sum_exp(log_weighted[:, :, is_target]) if is_target.any() else None
             source = None
             if (~is_target).any():
                 tasks = np.array([c.task_index for c in members])[~is_target]
-                full = log_weighted[:, :, ~is_target] + self._arrays["model_prefix"][rows][:, :, tasks]
-                source = np.logaddexp.reduce(full, axis=2)
+                source = log_sum_exp(log_weighted[:, :, ~is_target] + self._arrays["model_prefix"][rows][:, :, tasks])
             sums.append(_TermSums(group_parts, target, source))
         return sums
 
@@ -385,6 +404,7 @@ class MixtureCache:
             for key, twin in _LOG_SUMS.items():
                 self._arrays[twin] = np.full(self._arrays[key].shape, -np.inf)
         self._compact_rows(keep)
+        self._ill_rows = np.zeros(self.storage.n, dtype=bool)
         for comp in removed:
             self.group_sizes[comp.group] -= comp.size
         emptied = sorted({comp.group for comp in removed if self.group_sizes[comp.group] == 0})
@@ -407,15 +427,16 @@ class MixtureCache:
         self._forget_queries()
 
     def _compact_rows(self, keep: np.ndarray) -> None:
-        n_old, n_kept = keep.shape[0], int(np.count_nonzero(keep))
         for key, array in self._arrays.items():
-            array[:n_kept] = array[:n_old][keep]
-            array[n_kept:n_old] = _FILL[key]
+            compact_rows(array, keep, _FILL[key])
 
-    def _subtract(self, key: str, index: Rows | tuple[Rows, slice, int], log_part: np.ndarray) -> None:
+    def _subtract(self, key: str, index: slice | tuple[slice, slice, int], log_part: np.ndarray) -> None:
+        """Remove terms from a log-sum in place and flag the rows where that left too few exact digits."""
         array, removed = self._arrays[key], self._arrays[_LOG_SUMS[key]]
-        array[index] = log_subtract(array[index], log_part)
-        removed[index] = np.logaddexp(removed[index], log_part)
+        value = log_subtract(array[index], log_part)
+        mass = np.logaddexp(removed[index], log_part)
+        array[index], removed[index] = value, mass
+        self._ill_rows |= ill_conditioned(value, mass).any(axis=1)
 
     def _drop_groups(self, emptied: list[int]) -> None:
         """Remove the columns of emptied control-variate groups and renumber the others."""
@@ -484,15 +505,11 @@ class MixtureCache:
         self._current_target_group = current
 
     def _recompute_ill_conditioned_rows(self) -> None:
-        n = self.storage.n
-        arrays = self._arrays
-        bad = np.zeros(n, dtype=bool)
-        for key, twin in _LOG_SUMS.items():
-            flags = ill_conditioned(arrays[key][:n], arrays[twin][:n])
-            bad |= flags.reshape(n, -1).any(axis=1) if flags.size else False
-        rows = np.flatnonzero(bad)
+        """Recompute exactly, from the remaining components, every cached sum of the rows flagged by :meth:`_subtract`."""
+        rows = np.flatnonzero(self._ill_rows)
         if rows.size == 0:
             return
+        arrays = self._arrays
         for key, twin in _LOG_SUMS.items():
             arrays[key][rows] = -np.inf
             arrays[twin][rows] = -np.inf

@@ -77,6 +77,26 @@ class Eviction:
     keep: np.ndarray
 
 
+def compact_rows(array: np.ndarray, keep: np.ndarray, fill: float = 0.0) -> None:
+    """
+    Move the kept rows of ``array[:len(keep)]`` to its front, in order, in place; the freed rows get ``fill``.
+
+    Rows before the first removed one do not move, and the others move as contiguous blocks, so evicting old
+    components near the end of the stored data copies only what follows them.
+
+    :param array: ``(capacity, ...)`` rows
+    :param keep: ``(N_old,)`` mask of the rows to keep
+    :param fill: value of the freed rows
+    """
+    edges = np.flatnonzero(np.diff(np.concatenate([[False], keep, [False]]).astype(np.int8)))
+    destination = 0
+    for start, stop in zip(edges[::2], edges[1::2], strict=True):
+        if start != destination:
+            array[destination : destination + stop - start] = array[start:stop]
+        destination += stop - start
+    array[destination : keep.shape[0]] = fill
+
+
 def validate_cap(max_trajectories: Any, max_components: Any) -> tuple[int | None, int | None]:
     """
     Check the optional caps on the stored data.
@@ -446,9 +466,7 @@ class TrajectoryStorage:
         n_kept = int(keep.sum())
         if indices:
             for key in (*_STEP_ARRAYS, *_ROW_ARRAYS):
-                array = self._arrays[key]
-                array[:n_kept] = array[: self.n][keep]
-                array[n_kept : self.n] = 0
+                compact_rows(self._arrays[key], keep)
         removed_set = set(indices)
         removed = [self.components[j] for j in indices]
         survivors = [c for j, c in enumerate(self.components) if j not in removed_set]

@@ -235,6 +235,17 @@ def test_without_recomputation_the_adversarial_case_loses_every_digit(monkeypatc
     assert min(errors) > 1e-6, errors
 
 
+def test_log_add_and_log_sum_exp_match_numpy() -> None:
+    rng = np.random.default_rng(13)
+    a, b = 50.0 * rng.standard_normal((200, 7)), 50.0 * rng.standard_normal((200, 7))
+    a[::5], b[::7], b[::3, 2] = -np.inf, -np.inf, 1e300  # empty terms, both empty, huge
+    with np.errstate(over="ignore"):
+        np.testing.assert_allclose(mixture_cache.log_add(a, b), np.logaddexp(a, b), rtol=1e-15, atol=0)
+        np.testing.assert_allclose(mixture_cache.log_sum_exp(a), np.logaddexp.reduce(a, axis=1), rtol=1e-14, atol=0)
+    assert np.all(mixture_cache.log_sum_exp(np.full((3, 4), -np.inf)) == -np.inf)
+    np.testing.assert_array_equal(mixture_cache.log_sum_exp(a[:, :1]), a[:, 0])
+
+
 def test_log_subtract_flags_what_it_cannot_represent() -> None:
     total = np.array([np.log(3.0), 0.0, 0.0, np.log(2.0), -np.inf])
     part = np.array([0.0, 0.0, np.log(2.0), -np.inf, -np.inf])

@@ -11,8 +11,8 @@ sums over steps ``<= t``, frozen after an episode's last step). The cache keeps,
 - ``A_T = log sum_{j: task(j) == target} n_j exp(Pi_j)``, its target part without the model.
 
 A component's terms never change once it exists (its n_j is fixed), so adding a component costs one new column
-for the old rows (one ``logaddexp`` each) and all components for the new rows; nothing is recomputed. The
-denominator is ``log sum_j n_j q_j = logaddexp(F, A_T + P_target)``, an O(N T) operation per query.
+for the old rows (one log-space addition each) and all components for the new rows; nothing is recomputed. The
+denominator is ``log sum_j n_j q_j = log(e^F + e^(A_T + P_target))``, an O(N T) operation per query.
 
 Evicting components (:meth:`MixtureCache.evict`) drops their rows and subtracts their terms from the sums of the
 kept rows in log space (one policy evaluation of the evicted components on the kept rows; models are cached).
@@ -103,6 +103,20 @@ def policy_prefix(
     return np.cumsum(per_step, axis=1)
 
 
+def log_add(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """
+    ``log(exp(a) + exp(b))`` elementwise, as ``np.logaddexp`` but about 4x faster.
+
+    :param a: log-terms (finite or ``-inf``)
+    :param b: log-terms, broadcastable with ``a``
+    :return: the log of the sums
+    """
+    high = np.maximum(a, b)
+    with np.errstate(invalid="ignore"):
+        gap = np.minimum(a, b) - high  # NaN where both are -inf
+    return np.where(np.isneginf(high), high, high + np.log1p(np.exp(gap)))
+
+
 def log_sum_exp(values: np.ndarray) -> np.ndarray:
     """
     ``log sum exp`` over the last axis, shifted by the maximum (3x faster than ``np.logaddexp.reduce``).
@@ -152,8 +166,7 @@ def _family_batches(comps: list[StoredComponent]) -> list[list[StoredComponent]]
     """Components grouped by density family (same features, std and action dimension), in order."""
     by_family: dict[str, list[StoredComponent]] = {}
     for comp in comps:
-        signature = repr((comp.family.feature_map.config(), comp.family.log_std.tobytes(), comp.family.action_dim))
-        by_family.setdefault(signature, []).append(comp)
+        by_family.setdefault(comp.family_key, []).append(comp)
     return list(by_family.values())
 
 
@@ -167,17 +180,18 @@ class _TermSums:
 
     def merge(self, other: "_TermSums") -> "_TermSums":
         def combine(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
-            return b if a is None else a if b is None else np.logaddexp(a, b)
+            return b if a is None else a if b is None else log_add(a, b)
 
         groups = dict(self.groups)
         for group, part in other.groups.items():
-            groups[group] = part if group not in groups else np.logaddexp(groups[group], part)
+            groups[group] = part if group not in groups else log_add(groups[group], part)
         return _TermSums(groups, combine(self.target, other.target), combine(self.source, other.source))
 
 
 class MixtureCache:
     """
-    The caches above for one storage; every change of the storage goes through :meth:`prepare` / :meth:`commit`.
+    The caches above for one storage; every change of the storage goes through :meth:`prepare` / :meth:`commit`
+    (adding a component) or :meth:`evict` (removing components).
 
     :param storage: the trajectories
     :param target_model: log-density provider of the target task (exact or estimated)
@@ -335,7 +349,7 @@ class MixtureCache:
         past = self._past_target_group
         # The current group holds one component, so nothing was ever removed from it: its removed mass is nil.
         group_policy = self.view("group_policy")
-        group_policy[:, :, past] = np.logaddexp(group_policy[:, :, past], group_policy[:, :, current])
+        group_policy[:, :, past] = log_add(group_policy[:, :, past], group_policy[:, :, current])
         group_policy[:, :, current] = -np.inf
         self.group_sizes[past] += self.group_sizes[current]
         for comp in self.storage.components:
@@ -380,11 +394,11 @@ class MixtureCache:
         for sums in self._term_sums(rows, comps):
             group_policy = arrays["group_policy"]
             for group, part in sums.groups.items():
-                group_policy[rows, :, group] = np.logaddexp(group_policy[rows, :, group], part)
+                group_policy[rows, :, group] = log_add(group_policy[rows, :, group], part)
             if sums.target is not None:
-                arrays["target_policy_mixture"][rows] = np.logaddexp(arrays["target_policy_mixture"][rows], sums.target)
+                arrays["target_policy_mixture"][rows] = log_add(arrays["target_policy_mixture"][rows], sums.target)
             if sums.source is not None:
-                arrays["source_mixture"][rows] = np.logaddexp(arrays["source_mixture"][rows], sums.source)
+                arrays["source_mixture"][rows] = log_add(arrays["source_mixture"][rows], sums.source)
 
     # -- eviction -----------------------------------------------------------------------------------------------
 
@@ -434,7 +448,7 @@ class MixtureCache:
         """Remove terms from a log-sum in place and flag the rows where that left too few exact digits."""
         array, removed = self._arrays[key], self._arrays[_LOG_SUMS[key]]
         value = log_subtract(array[index], log_part)
-        mass = np.logaddexp(removed[index], log_part)
+        mass = log_add(removed[index], log_part)
         array[index], removed[index] = value, mass
         self._ill_rows |= ill_conditioned(value, mass).any(axis=1)
 
@@ -559,9 +573,7 @@ class MixtureCache:
     def log_mixture(self) -> np.ndarray:
         """``(N, T)`` ``log sum_j n_j q_j`` of every prefix (unnormalised balance-heuristic denominator; read-only)."""
         if self._mixture is None:
-            mixture = np.logaddexp(
-                self.view("source_mixture"), self.view("target_policy_mixture") + self.target_model_prefix()
-            )
+            mixture = log_add(self.view("source_mixture"), self.view("target_policy_mixture") + self.target_model_prefix())
             mixture.flags.writeable = False
             self._mixture = mixture
         return self._mixture

@@ -11,6 +11,7 @@ added and at their metadata (origin, task, size), never at their trajectories, r
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,12 @@ class StoredComponent:
     @property
     def params(self) -> np.ndarray:
         return self.meta.policy_params
+
+    @cached_property
+    def family_key(self) -> str:
+        """Identity of the density family (features, std, action dimension): components sharing it are vectorised."""
+        family = self.family
+        return repr((family.feature_map.config(), family.log_std.tobytes(), family.action_dim))
 
 
 @dataclass
@@ -457,6 +464,7 @@ class TrajectoryStorage:
     def evict(self, evicted: Sequence[int]) -> Eviction:
         """
         Remove whole components and compact the arrays; the others keep their order and are renumbered.
+        (:class:`~sb3_mistransfer.buffer.TrajectoryBuffer` overrides this to shrink its caches too.)
 
         :param evicted: component indices
         :return: the removed records and the ``(N_old,)`` mask of the kept rows

@@ -13,10 +13,10 @@ Every estimator reads its data through this one path: the MIS estimators use all
 rows of the last target batch.
 
 An optional cap (``max_trajectories``, ``max_components``) bounds the stored data: after each added component,
-whole components are evicted -- the learner's past target batches oldest first, then the other components in the
-order they were added, never the component just added -- and every cache shrinks with the storage (see
-:func:`~sb3_mistransfer.common.trajectory_storage.components_to_evict` for why the rule keeps the estimators
-unbiased).
+whole components are evicted -- the learner's past target batches oldest first, then the sources in the order they
+were added, the newest target batch only if nothing else is left, never the component just added -- and every
+cache shrinks with the storage (see :func:`~sb3_mistransfer.common.trajectory_storage.components_to_evict` for
+why the rule keeps the estimators unbiased).
 """
 
 import warnings
@@ -204,8 +204,9 @@ class TrajectoryBuffer(TrajectoryStorage):
     def enforce_cap(self) -> list[int]:
         """
         Evict whole components until at most ``max_trajectories`` trajectories and ``max_components`` components
-        remain: the learner's past target batches oldest first, then the others in the order they were added; the
-        last component is kept. Called by :meth:`add_component`.
+        remain: the learner's past target batches oldest first, then the sources in the order they were added, then
+        the newest target batch; the last component is kept
+        (:func:`~sb3_mistransfer.common.trajectory_storage.components_to_evict`). Called by :meth:`add_component`.
 
         :return: the evicted components' indices before the eviction
         """

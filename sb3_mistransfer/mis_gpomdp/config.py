@@ -7,6 +7,7 @@ import torch as th
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
+from sb3_mistransfer.common.trajectory_storage import validate_cap
 from sb3_mistransfer.estimators import ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.models import make_model_estimator
 
@@ -119,6 +120,22 @@ def _check_batch_settings(model: "MISGPOMDP", transfer: bool) -> None:
             )
 
 
+def _validate_cap(model: "MISGPOMDP") -> None:
+    """The cap on the stored data must hold at least the largest batch an iteration can collect (never evicted)."""
+    model.max_trajectories, model.max_components = validate_cap(model.max_trajectories, model.max_components)
+    if model.max_trajectories is None:
+        return
+    if model.adaptive_batch:
+        largest, source = max(model.n_min, int(np.ceil(model.ess_min))), f"max(n_min={model.n_min}, ess_min={model.ess_min})"
+    else:
+        largest, source = model.batch_episodes, f"batch_episodes={model.batch_episodes}"
+    if model.max_trajectories < largest:
+        raise ValueError(
+            f"max_trajectories={model.max_trajectories} is smaller than the largest batch an iteration can collect "
+            f"({source} = {largest}); the current batch is never evicted"
+        )
+
+
 def validate_hyperparameters(model: "MISGPOMDP") -> None:
     """
     Check every hyper-parameter of ``model``, alone and in combination, and normalise names in place (estimator,
@@ -151,6 +168,7 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
     if model.baseline not in BASELINES:
         raise ValueError(f"unknown baseline {model.baseline!r}; expected one of {BASELINES}")
     _check_batch_settings(model, transfer)
+    _validate_cap(model)
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
     make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
     if model.source_models not in SOURCE_MODELS:

@@ -188,6 +188,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._mid_episode: np.ndarray | None = None
         self.batch_size_episodes = 0
         self.last_ess = float("nan")
+        self.last_weights: np.ndarray | None = None
         self.trajectory_buffer: TrajectoryBuffer | None = None
         self.target_model_estimator: ModelEstimator | None = None
         if self.env is not None:
@@ -476,6 +477,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if not np.all(np.isfinite(gradient)):
             raise ValueError(f"the {self.estimator} gradient is not finite ({gradient}); check the data and the step size")
         self.last_ess = weights_ess(self.estimator_settings, weights)
+        self.last_weights = weights
         self.policy.optimizer.zero_grad()
         self.policy.set_gradient(gradient)
         self.policy.optimizer.step()
@@ -574,6 +576,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "_seeds",
             "_target",
             "_mid_episode",
+            "last_weights",
         ]
 
 

@@ -1,0 +1,176 @@
+"""
+Command line of the paper's experiments::
+
+    python -m sb3_mistransfer.experiments list
+    python -m sb3_mistransfer.experiments run SCENARIO [--seeds N] [--workers W] [--out DIR] [--budget EPISODES]
+                                              [--backend process|ray] [--variants KEY ...] [--smoke]
+    python -m sb3_mistransfer.experiments plot DIR [--out FILE] [--partial]
+    python -m sb3_mistransfer.experiments report DIR [DIR ...] [--page docs/results.md] [--partial]
+
+``run`` writes one CSV per (variant, seed) into DIR (default ``results/SCENARIO``) plus ``config.json``; finished
+runs are skipped, so an interrupted run is resumed by running the same command again.
+"""
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from sb3_mistransfer.experiments.results import IncompleteResultsError
+from sb3_mistransfer.experiments.runner import BACKENDS, describe_summary, run_scenario, unavailable_reason
+from sb3_mistransfer.experiments.scenarios import SCENARIOS, Scenario, ScenarioError
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def scenario_rows(workers: int) -> list[list[str]]:
+    """:return: one row per scenario: name, figure, variants, seeds, budget, runs, time per seed, estimated total."""
+    rows = []
+    for scenario in SCENARIOS.values():
+        unavailable = [v.key for v in scenario.variants if unavailable_reason(scenario, v) is not None]
+        runnable = [v for v in scenario.variants if v.key not in unavailable]
+        runs = sum(1 if v.deterministic else scenario.seeds for v in runnable)
+        variants = f"{len(runnable)}" + (f" (+{len(unavailable)} unavailable)" if unavailable else "")
+        if scenario.seconds_per_seed is None:
+            per_seed = total = "not measured"
+        else:
+            per_seed = _duration(scenario.seconds_per_seed)
+            total = _duration(scenario.seconds_per_seed * scenario.seeds / max(1, min(workers, runs)))
+        rows.append(
+            [scenario.name, scenario.figure, variants, str(scenario.seeds), str(scenario.budget), str(runs), per_seed, total]
+        )
+    return rows
+
+
+def _print_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> None:
+    widths = [max(len(str(x)) for x in column) for column in zip(header, *rows, strict=True)]
+    for line in (header, *rows):
+        print("  ".join(str(cell).ljust(width) for cell, width in zip(line, widths, strict=True)).rstrip())
+
+
+def _list(args: argparse.Namespace) -> int:
+    workers = os.cpu_count() or 1
+    header = ["scenario", "paper", "variants", "seeds", "budget", "runs", "per seed", f"total ({workers} workers)"]
+    _print_table(header, scenario_rows(workers))
+    print(
+        "\nDefaults of `run SCENARIO`; times measured on a 2-core machine (one worker per seed, all variants) and "
+        "extrapolated. Variants of a scenario:"
+    )
+    for scenario in SCENARIOS.values():
+        print(f"  {scenario.name}: " + ", ".join(_variant_names(scenario)))
+    return 0
+
+
+def _variant_names(scenario: Scenario) -> list[str]:
+    if scenario.kind == "step-sizes":
+        learners = [v for v in scenario.variants if v.kind == "learner"]
+        groups = sorted({v.group for v in learners})
+        grids = {
+            name: sorted({float(v.params["learning_rate"]) for v in learners if v.params.get("optimizer") == name})
+            for name in ("sgd", "adam")
+        }
+        sizes = " + ".join(f"{len(rates)} {name} step sizes" for name, rates in grids.items())
+        return [f"{len(groups)} estimators x ({sizes}), plus exact-gradient references ({len(scenario.variants)} variants)"]
+    return [v.key for v in scenario.variants]
+
+
+def _run(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else Path("results") / (args.scenario + ("-smoke" if args.smoke else ""))
+    summary = run_scenario(
+        args.scenario,
+        out,
+        seeds=args.seeds,
+        workers=args.workers,
+        budget=args.budget,
+        backend=args.backend,
+        variants=args.variants,
+        smoke=args.smoke,
+        cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+        progress=not args.no_progress,
+    )
+    for line in describe_summary(summary, args.scenario):
+        print(line)
+    return 0 if summary.ok else 1
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from sb3_mistransfer.experiments.plots import plot_folder
+
+    path = plot_folder(Path(args.folder), Path(args.out) if args.out else None, allow_incomplete=args.partial)
+    print(f"wrote {path}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from sb3_mistransfer.experiments.report import report_folders
+
+    page = Path(args.page) if args.page else None
+    text = report_folders([Path(f) for f in args.folders], page, Path(args.figures) if args.figures else None, args.partial)
+    if page is None:
+        print(text)
+    else:
+        print(f"updated {page}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """:return: the argument parser of ``python -m sb3_mistransfer.experiments``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_mistransfer.experiments",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+    commands.add_parser("list", help="the scenarios with their default sizes and measured times").set_defaults(func=_list)
+
+    run = commands.add_parser("run", help="run a scenario's seeds (resumable)")
+    run.add_argument("scenario", choices=sorted(SCENARIOS), help="scenario name (see `list`)")
+    run.add_argument("--seeds", type=int, default=None, help="seeds 0 .. N-1 (default: the scenario's)")
+    run.add_argument("--workers", type=int, default=None, help="parallel runs (default: the CPU count; 0: in this process)")
+    run.add_argument("--out", default=None, help="results folder (default: results/SCENARIO)")
+    run.add_argument("--budget", type=int, default=None, help="target episodes per run (default: the scenario's)")
+    run.add_argument(
+        "--backend", choices=BACKENDS, default="process", help="local process pool, or Ray (RAY_ADDRESS) with the ray extra"
+    )
+    run.add_argument("--variants", nargs="+", default=None, metavar="KEY", help="run only these variants")
+    run.add_argument("--smoke", action="store_true", help="tiny source datasets: checks that everything runs")
+    run.add_argument("--cache-dir", default=None, help="source dataset cache (default: $SB3_MISTRANSFER_CACHE)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(func=_run)
+
+    plot = commands.add_parser("plot", help="draw a results folder's figure (PNG)")
+    plot.add_argument("folder", help="results folder written by `run`")
+    plot.add_argument("--out", default=None, help="PNG path (default: DIR/SCENARIO.png)")
+    plot.add_argument("--partial", action="store_true", help="draw the complete runs even if some are missing")
+    plot.set_defaults(func=_plot)
+
+    report = commands.add_parser("report", help="tables of results folders (markdown); fill the results page")
+    report.add_argument("folders", nargs="+", help="results folders")
+    report.add_argument("--page", default=None, help="fill this page's generated blocks (e.g. docs/results.md)")
+    report.add_argument("--figures", default=None, help="where the page's figures go (default: figures/ beside it)")
+    report.add_argument("--partial", action="store_true", help="tabulate the complete runs even if some are missing")
+    report.set_defaults(func=_report)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """
+    :param argv: command-line arguments (default: ``sys.argv[1:]``)
+    :return: the exit status (0: success; 1: some runs failed; 2: the request could not be carried out)
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ScenarioError, IncompleteResultsError, FileNotFoundError, ImportError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+__all__ = ["build_parser", "main"]

@@ -1,0 +1,128 @@
+"""Report tables against hand computations on hand-made result folders, and the results-page blocks."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sb3_mistransfer.experiments.report import build_report, update_page
+from sb3_mistransfer.experiments.results import format_run_csv, run_path, write_text
+from sb3_mistransfer.experiments.scenarios import ScenarioError
+
+#: final |theta - K*| per seed of three variants (lower is better); theta_0 is 0.5 away
+FINAL = {"pdcv": [0.20, 0.25, 0.30, 0.22], "gpomdp-10": [0.30, 0.33, 0.41, 0.31], "pdcv-sr": [0.21, 0.35, 0.29, 1.5]}
+
+
+def _meta(label: str, estimator: str, sources: bool, role: str = "paper", **params: float) -> dict:
+    return {
+        "label": label,
+        "role": role,
+        "kind": "learner",
+        "group": "",
+        "note": "",
+        "env_id": "mistransfer/LQG1D-v0",
+        "env_kwargs": {},
+        "sources": {"kind": "fixed-tasks"} if sources else None,
+        "params": {"estimator": estimator, **params},
+    }
+
+
+def _folder(tmp_path: Path, variants: dict, finals: dict, kind: str = "curves") -> Path:
+    config = {
+        "scenario": "test-scenario",
+        "title": "t",
+        "figure": "Fig. 0",
+        "description": "d",
+        "kind": kind,
+        "budget": 10,
+        "smoke": False,
+        "headline": "distance",
+        "higher_is_better": False,
+        "checkpoints": [0.5, 1.0],
+        "panels": [{"column": "distance", "ylabel": "|theta - K*|", "x": "episodes", "log": False}],
+        "variants": variants,
+        "variant_order": list(variants),
+        "runs": {key: list(range(len(values))) for key, values in finals.items()},
+        "unavailable": {},
+    }
+    write_text(tmp_path / "config.json", json.dumps(config))
+    for key, values in finals.items():
+        for seed, final in enumerate(values):
+            rows = [
+                {"iteration": 0.0, "target_episodes": 0.0, "distance": 0.5, "batch_episodes": 5.0},
+                {"iteration": 1.0, "target_episodes": 5.0, "distance": 0.4, "batch_episodes": 5.0},
+                {"iteration": 2.0, "target_episodes": 10.0, "distance": final, "batch_episodes": math.nan},
+            ]
+            header = {"scenario": "test-scenario", "variant": key, "seed": seed}
+            status = "diverged" if final > 1.4 else "ok"
+            text = format_run_csv(header, rows, {"status": status, "wall_time": 1.0, "cpu_time": 2.0})
+            write_text(run_path(tmp_path, key, seed), text)
+    return tmp_path
+
+
+def _ci(values: list[float]) -> str:
+    """``mean ± half-width`` of the Student-t 95% interval, the half-width at two significant digits."""
+    array = np.array(values)
+    mean, half = array.mean(), stats.t.ppf(0.975, array.size - 1) * array.std(ddof=1) / math.sqrt(array.size)
+    decimals = 1 - math.floor(math.log10(half))
+    return f"{mean:.{decimals}f} ± {half:.{decimals}f}"
+
+
+def test_headline_and_paired_tables(tmp_path: Path) -> None:
+    variants = {
+        "pdcv": _meta("PDCV", "PDCV", sources=True),
+        "gpomdp-10": _meta("GPOMDP (batch 10)", "GPOMDP", sources=False),
+        "pdcv-sr": _meta("PDCV sample reuse", "PDCV", sources=False, role="control"),
+    }
+    report = build_report(_folder(tmp_path, variants, FINAL))
+    (_, headline), (_, sampling), (caption, paired) = report.tables
+    lines = {line.split(" | ")[0].strip("| "): line for line in headline.splitlines()[2:]}
+    assert f"| 0.400 ± 0 | {_ci(FINAL['pdcv'])} | 0/4 |" in lines["PDCV"]  # after 5 episodes: 0.4 for every seed
+    assert "| 1/4 |" in lines["PDCV sample reuse"]  # one run ended 3 times farther than it started
+    assert "| 2.00 ± 0 | 5.00 ± 0 |" in sampling  # iterations and episodes per iteration
+    # Improvement of PDCV over each baseline, paired by seed, positive = closer to K*.
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:] for line in paired.splitlines()[2:]}
+    for column, base in enumerate(("gpomdp-10", "pdcv-sr")):
+        differences = [b - a for a, b in zip(FINAL["pdcv"], FINAL[base], strict=True)]
+        assert rows["PDCV"][column].strip(" |").startswith(_ci(differences))
+    assert "(better)" in rows["PDCV"][0] and "(no significant difference)" in rows["PDCV"][1]
+    assert "positive = better" in caption and len(rows) == 1  # the baselines are not compared with themselves
+    assert any("12 runs" in note and "24.0 s of CPU" in note for note in report.notes)
+
+
+def test_step_size_tables(tmp_path: Path) -> None:
+    variants, finals = {}, {}
+    for group, values in (
+        ("PDCV", {1e-5: [0.3, 0.32], 1e-4: [0.1, 0.12]}),
+        ("GPOMDP (batch 5)", {1e-5: [0.2, 0.24], 1e-4: [0.15, 1.5]}),
+    ):
+        for rate, runs in values.items():
+            key = f"{group[:4]}@sgd-{rate:.0e}"
+            variants[key] = {**_meta(group, "PDCV", False, learning_rate=rate, optimizer="sgd"), "group": group}
+            finals[key] = runs
+    report = build_report(_folder(tmp_path, variants, finals, kind="step-sizes"))
+    (_, sgd), (_, best) = report.tables
+    assert "[1/2]" in sgd and sgd.count("[0/2]") == 3  # the run ending at 1.5 diverged
+    rows = {line.split(" | ")[0].strip("| "): line for line in best.splitlines()[2:]}
+    assert "1e-04 (0.110)" in rows["PDCV"] and "1e-05 (0.220)" in rows["GPOMDP (batch 5)"]  # 0.825 mean at 1e-4
+
+
+def test_page_blocks_are_replaced_in_place(tmp_path: Path) -> None:
+    variants = {"pdcv": _meta("PDCV", "PDCV", sources=True), "gpomdp-10": _meta("GPOMDP (batch 10)", "GPOMDP", False)}
+    report = build_report(_folder(tmp_path / "results", variants, {k: FINAL[k] for k in variants}))
+    page = tmp_path / "results.md"
+    before = "# Results\n\nprose A\n<!-- results:test-scenario:start -->\nplaceholder\n<!-- results:test-scenario:end -->\n"
+    other = "<!-- results:other:start -->\nkeep\n<!-- results:other:end -->\nprose B\n"
+    page.write_text(before + other)
+    assert update_page(page, [(report, "figures/test-scenario.png")]) == ["test-scenario"]
+    text = page.read_text()
+    assert text.startswith("# Results\n\nprose A\n<!-- results:test-scenario:start -->\n") and text.endswith(other)
+    assert "placeholder" not in text and "![test-scenario](figures/test-scenario.png)" in text and "| PDCV |" in text
+    update_page(page, [(report, None)])  # idempotent: the block is replaced again, not duplicated
+    assert page.read_text().count("<!-- results:test-scenario:start -->") == 1
+    report.name = "absent"
+    with pytest.raises(ScenarioError, match="no block <!-- results:absent:start -->"):
+        update_page(page, [(report, None)])

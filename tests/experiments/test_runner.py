@@ -1,0 +1,181 @@
+"""The runner: resuming, refusing mixed configurations, naming incomplete runs, identical results on every backend."""
+
+import importlib.util
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_mistransfer.experiments.results import read_run_csv, run_path
+from sb3_mistransfer.experiments.runner import run_scenario, unavailable_reason
+from sb3_mistransfer.experiments.scenarios import ScenarioError, get_scenario
+from sb3_mistransfer.mis_gpomdp import MISGPOMDP
+from tests.experiments.experiments_testing import csv_files, run_cli, timing_free, without_timing
+
+#: a cheap configuration: no sources, three kinds of runs (MIS learner, GPOMDP, exact gradient)
+SAMPLE_REUSE = ["lqr-sample-reuse", "--variants", "pdcv-sr", "gpomdp-10", "exact-10", "--budget", "20", "--workers", "0"]
+#: with sources (smoke size) for the backend comparisons
+TRANSFER = ["lqr-transfer", "--variants", "pdcv", "gpomdp-5", "--budget", "10", "--smoke", "--seeds", "2"]
+
+
+def _run(capsys: pytest.CaptureFixture[str], out: Path, *argv: str) -> tuple[int, str, str]:
+    return run_cli(capsys, "run", *argv, "--out", str(out), "--no-progress")
+
+
+def test_resume_skips_finished_runs_and_redoes_half_written_ones(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "reuse"
+    status, stdout, stderr = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "2")
+    assert status == 0, stderr
+    assert "5 runs done" in stdout  # 2 seeds x 2 learners + 1 exact-gradient run
+    first = {p: (out / p).read_text() for p in csv_files(out)}
+    stamps = {p: (out / p).stat().st_mtime_ns for p in first}
+
+    half = run_path(out, "pdcv-sr", 1)
+    half.write_text("".join(half.read_text().splitlines(keepends=True)[:-2]))  # lose the last row and the end line
+    missing = run_path(out, "gpomdp-10", 0)
+    missing.unlink()
+    summary = run_scenario(
+        "lqr-sample-reuse", out, seeds=3, workers=0, budget=20, variants=["pdcv-sr", "gpomdp-10", "exact-10"], progress=False
+    )
+    redone = {"pdcv-sr/seed-001", "gpomdp-10/seed-000"}
+    new = {"pdcv-sr/seed-002", "gpomdp-10/seed-002"}
+    assert set(summary.completed) == redone | new
+    assert set(summary.skipped) == {"pdcv-sr/seed-000", "gpomdp-10/seed-001", "exact-10/seed-000"}
+    for path, text in first.items():
+        name = f"{path.parent.name}/{path.stem}"
+        if name in redone:
+            # Rerun from scratch: the same file again, timing aside.
+            assert without_timing(out / path) == timing_free(text)
+        else:
+            assert (out / path).stat().st_mtime_ns == stamps[path], f"{name} was rewritten"
+    config = json.loads((out / "config.json").read_text())
+    assert config["runs"] == {"pdcv-sr": [0, 1, 2], "gpomdp-10": [0, 1, 2], "exact-10": [0]}
+
+    status, stdout, _ = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "3")
+    assert status == 0 and "0 runs done" in stdout and "7 already finished" in stdout
+
+
+def test_a_folder_of_other_settings_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "reuse"
+    assert _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1")[0] == 0
+    before = {p: (out / p).read_text() for p in csv_files(out)}
+    status, _, stderr = _run(capsys, out, *SAMPLE_REUSE[:-4], "--budget", "30", "--workers", "0", "--seeds", "1")
+    assert status == 2 and "budget = 20" in stderr and "another --out" in stderr
+    status, _, stderr = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1", "--smoke")
+    assert status == 2 and "smoke" in stderr
+    assert {p: (out / p).read_text() for p in csv_files(out)} == before
+
+
+def test_plot_and_report_name_the_incomplete_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "reuse"
+    assert _run(capsys, out, *SAMPLE_REUSE, "--seeds", "2")[0] == 0
+    run_path(out, "gpomdp-10", 1).unlink()
+    half = run_path(out, "pdcv-sr", 0)
+    text = half.read_text()
+    half.write_text(text[: len(text) // 2])  # cut in the middle of a row
+    for command in ("plot", "report"):
+        status, _, stderr = run_cli(capsys, command, str(out))
+        assert status == 2
+        assert "run gpomdp-10/seed-001 is incomplete" in stderr and "missing" in stderr
+        assert "run pdcv-sr/seed-000 is incomplete" in stderr and "half-written" in stderr
+        assert "pdcv-sr/seed-001" not in stderr and "exact-10" not in stderr
+    status, _, _ = run_cli(capsys, "plot", str(out), "--partial")
+    assert status == 0 and (out / "lqr-sample-reuse.png").exists()
+
+
+def test_a_diverging_run_is_recorded_and_a_failing_one_retried(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "reuse"
+    train = MISGPOMDP.train
+
+    def diverge_at_second_step(self: MISGPOMDP) -> None:
+        if self._n_updates == 1:
+            raise ValueError(f"the {self.estimator} gradient is not finite ([nan]); check the data and the step size")
+        train(self)
+
+    monkeypatch.setattr(MISGPOMDP, "train", diverge_at_second_step)
+    status, stdout, _ = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1")
+    assert status == 0 and "(2 diverged)" in stdout
+    record = read_run_csv(run_path(out, "pdcv-sr", 0))
+    assert record.status == "diverged" and "not finite" in record.footer["message"]
+    # Rows: the step taken, the batch whose step failed (no step statistics) and the final parameters.
+    assert record.columns["iteration"].tolist() == [0, 1, 2]
+    assert record.columns["batch_episodes"].tolist()[:2] == [10, 10]
+    assert np.isfinite(record.columns["ess"][0]) and np.isnan(record.columns["ess"][1])
+    assert record.columns["theta_0"][2] == record.columns["theta_0"][1]  # the failed step did not move theta
+
+    def fail(self: MISGPOMDP) -> None:
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(MISGPOMDP, "train", fail)
+    other = tmp_path / "failing"
+    status, stdout, stderr = _run(capsys, other, *SAMPLE_REUSE, "--seeds", "1")
+    assert status == 1 and "RuntimeError: a bug" in stderr and "failed: pdcv-sr/seed-000" in stdout
+    assert not run_path(other, "pdcv-sr", 0).exists() and run_path(other, "exact-10", 0).exists()
+    monkeypatch.setattr(MISGPOMDP, "train", train)
+    status, stdout, _ = _run(capsys, other, *SAMPLE_REUSE, "--seeds", "1")
+    assert status == 0 and "2 runs done" in stdout and "1 already finished" in stdout
+
+
+@pytest.fixture(scope="module")
+def in_process_results(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The transfer configuration run in this process (the reference of the backend comparisons)."""
+    out = tmp_path_factory.mktemp("in-process")
+    cache = tmp_path_factory.mktemp("cache-in-process")
+    from sb3_mistransfer.experiments.cli import main
+
+    assert main(["run", *TRANSFER, "--workers", "0", "--out", str(out), "--cache-dir", str(cache), "--no-progress"]) == 0
+    return out
+
+
+def _assert_same_results(left: Path, right: Path) -> None:
+    files = csv_files(left)
+    assert files == csv_files(right) and len(files) == 4
+    for path in files:
+        assert without_timing(left / path) == without_timing(right / path), path
+
+
+def test_process_pool_gives_the_results_of_a_single_process(
+    in_process_results: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Separate caches: the workers build the source datasets themselves.
+    out = tmp_path / "pool"
+    status, _, stderr = _run(capsys, out, *TRANSFER, "--workers", "2", "--cache-dir", str(tmp_path / "cache"))
+    assert status == 0, stderr
+    _assert_same_results(in_process_results, out)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the optional ray extra is not installed")
+def test_ray_backend_gives_the_results_of_the_process_backend(
+    in_process_results: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)  # a local Ray instance
+    out = tmp_path / "ray"
+    # One Ray worker: a second one would only add a second interpreter start on a two-core machine.
+    argv = [*TRANSFER, "--workers", "1", "--backend", "ray", "--cache-dir", str(tmp_path / "cache")]
+    status, _, stderr = _run(capsys, out, *argv)
+    assert status == 0, stderr
+    _assert_same_results(in_process_results, out)
+
+
+def test_model_variants_are_unavailable_or_valid_and_misconfigurations_are_errors() -> None:
+    scenario = get_scenario("cartpole-models")
+    for variant in scenario.variants:
+        reason = unavailable_reason(scenario, variant)
+        assert reason is None or "not available in this version" in reason
+    ideal = scenario.variant("pd-mis-ideal")
+    assert unavailable_reason(scenario, ideal) is None
+    with pytest.raises(ScenarioError, match="'pd-mis-ideal' of scenario 'cartpole-models' is misconfigured: n_min"):
+        unavailable_reason(scenario, replace(ideal, params={"n_min": 0}))
+    with pytest.raises(ScenarioError, match="unknown estimator"):
+        unavailable_reason(scenario, replace(ideal, estimator="PDXV"))
+
+
+def test_unknown_names_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    status, _, stderr = _run(capsys, tmp_path / "x", "lqr-transfer", "--variants", "pdcv", "nope")
+    assert status == 2 and "no variant(s) ['nope']" in stderr
+    status, _, stderr = run_cli(capsys, "plot", str(tmp_path / "nowhere"))
+    assert status == 2 and "config.json is missing" in stderr

@@ -57,11 +57,12 @@ def _print_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> None:
 
 def _list(args: argparse.Namespace) -> int:
     workers = os.cpu_count() or 1
-    header = ["scenario", "paper", "variants", "seeds", "budget", "runs", "per seed", f"total ({workers} workers)"]
+    header = ["scenario", "paper", "variants", "seeds", "budget", "runs", "CPU per seed", f"total ({workers} workers)"]
     _print_table(header, scenario_rows(workers))
     print(
-        "\nDefaults of `run SCENARIO`; times measured on a 2-core machine (one worker per seed, all variants) and "
-        "extrapolated. Variants of a scenario:"
+        "\nDefaults of `run SCENARIO`. CPU per seed: measured for one seed (its sources and the variants that ran at "
+        "the time: the model-estimation ones were not available), one worker; the total divides seeds x CPU per seed "
+        "by the workers, i.e. assumes idle cores. Variants:"
     )
     for scenario in SCENARIOS.values():
         print(f"  {scenario.name}: " + ", ".join(_variant_names(scenario)))
@@ -133,7 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="run a scenario's seeds (resumable)")
     run.add_argument("scenario", choices=sorted(SCENARIOS), help="scenario name (see `list`)")
     run.add_argument("--seeds", type=int, default=None, help="seeds 0 .. N-1 (default: the scenario's)")
-    run.add_argument("--workers", type=int, default=None, help="parallel runs (default: the CPU count; 0: in this process)")
+    run.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel runs (default: this machine's CPU count; 0: in this process, or with Ray: no limit)",
+    )
     run.add_argument("--out", default=None, help="results folder (default: results/SCENARIO)")
     run.add_argument("--budget", type=int, default=None, help="target episodes per run (default: the scenario's)")
     run.add_argument(

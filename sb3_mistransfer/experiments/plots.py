@@ -10,8 +10,18 @@ from typing import Any
 
 import numpy as np
 
-from sb3_mistransfer.experiments.results import RunRecord, load_results, step_values, t_band, value_at, variant_order
+from sb3_mistransfer.experiments.results import (
+    RunRecord,
+    load_results,
+    step_values,
+    t_band,
+    value_at,
+    variant_order,
+    windowed_values,
+)
 
+#: resolution of the PNGs (small files for the results page)
+DPI = 80
 #: line style per role: the paper's curves solid, fair controls dashed, references dotted
 ROLE_STYLES = {"paper": "-", "control": "--", "reference": ":"}
 
@@ -60,7 +70,11 @@ def plot_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: 
             meta = config["variants"][key]
             records = runs[key]
             grid = _grid(records, int(config["budget"]), panel["x"])
-            values = np.array([_values(r, panel["column"], grid, panel["x"]) for r in records])
+            window = float(panel.get("smooth", 0.0)) * float(config["budget"])
+            if window > 0 and panel["x"] == "episodes":
+                values = np.array([windowed_values(r, panel["column"], grid, window) for r in records])
+            else:
+                values = np.array([_values(r, panel["column"], grid, panel["x"]) for r in records])
             if not np.isfinite(values).any():
                 continue
             band = t_band(values, grid)
@@ -69,7 +83,8 @@ def plot_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: 
             if len(records) > 1:
                 axis.fill_between(grid, band.low, band.high, color=colors[key], alpha=0.15, lw=0)
         axis.set_xlabel("target episodes" if panel["x"] == "episodes" else "iteration")
-        axis.set_ylabel(panel["ylabel"])
+        smooth = float(panel.get("smooth", 0.0)) * float(config["budget"])
+        axis.set_ylabel(panel["ylabel"] + (f"\n(mean of the batches of the last {smooth:g} episodes)" if smooth else ""))
         if panel["log"]:
             axis.set_yscale("log")
         axis.grid(alpha=0.3)
@@ -77,7 +92,7 @@ def plot_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: 
     figure.legend(handles, labels, loc="outside lower center", ncols=min(3, max(len(labels), 1)), fontsize="small")
     figure.suptitle(f"{config['title']} ({config['figure']}); mean and Student-t 95% band", fontsize="medium")
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=90)
+    figure.savefig(path, dpi=DPI)
     return path
 
 
@@ -129,7 +144,7 @@ def plot_step_sizes(config: dict[str, Any], runs: dict[str, list[RunRecord]], pa
     figure.legend(handles, labels, loc="outside lower center", ncols=min(3, max(len(labels), 1)), fontsize="small")
     figure.suptitle(f"{config['title']}; mean and Student-t 95% band", fontsize="medium")
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=90)
+    figure.savefig(path, dpi=DPI)
     return path
 
 

@@ -266,6 +266,29 @@ def mean_ci(values: Iterable[float], confidence: float = 0.95) -> tuple[float, f
     return float(array.mean()), float(half), int(array.size)
 
 
+def windowed_values(record: RunRecord, column: str, grid: np.ndarray, window: float) -> np.ndarray:
+    """
+    The episode-weighted mean of a per-batch column (e.g. ``batch_return``) over the batches started in
+    ``[e - window, e]``, at every grid point ``e``; where no batch started in the window, the step value.
+
+    :param record: one run
+    :param column: CSV column of a per-batch quantity
+    :param grid: ``(G,)`` target episodes
+    :param window: window width in target episodes (> 0)
+    :return: ``(G,)`` values
+    """
+    start, size, value = record.column("target_episodes"), record.column("batch_episodes"), record.column(column)
+    keep = np.isfinite(value) & np.isfinite(size)
+    start, size, value = start[keep], size[keep], value[keep]
+    episodes = np.concatenate([[0.0], np.cumsum(size)])
+    mass = np.concatenate([[0.0], np.cumsum(size * value)])
+    high = np.searchsorted(start, grid, side="right")
+    low = np.searchsorted(start, grid - window, side="left")
+    count = episodes[high] - episodes[low]
+    windowed = np.divide(mass[high] - mass[low], count, out=np.zeros_like(count), where=count > 0)
+    return np.where(count > 0, windowed, step_values(record, column, grid))
+
+
 def value_at(record: RunRecord, column: str, episodes: float, window: float = 0.0) -> float:
     """
     The run's value of ``column`` after ``episodes`` target episodes.
@@ -273,17 +296,14 @@ def value_at(record: RunRecord, column: str, episodes: float, window: float = 0.
     :param record: one run
     :param column: CSV column
     :param episodes: target episodes
-    :param window: if > 0, the episode-weighted mean over the batches started in ``[episodes - window, episodes)``
-        (for noisy per-batch columns such as ``batch_return``); 0: the step value at ``episodes``
+    :param window: if > 0, :func:`windowed_values` over ``[episodes - window, episodes]`` (for noisy per-batch
+        columns such as ``batch_return``); 0: the step value at ``episodes``
     :return: the value (NaN if undefined)
     """
+    grid = np.array([float(episodes)])
     if window <= 0:
-        return float(step_values(record, column, np.array([float(episodes)]))[0])
-    start, size, value = record.column("target_episodes"), record.column("batch_episodes"), record.column(column)
-    inside = (start >= episodes - window) & (start < episodes) & np.isfinite(value) & np.isfinite(size)
-    if not inside.any():
-        return float(step_values(record, column, np.array([float(episodes)]))[0])
-    return float(np.sum(size[inside] * value[inside]) / np.sum(size[inside]))
+        return float(step_values(record, column, grid)[0])
+    return float(windowed_values(record, column, grid, window)[0])
 
 
 __all__ = [
@@ -305,5 +325,6 @@ __all__ = [
     "t_band",
     "value_at",
     "variant_order",
+    "windowed_values",
     "write_text",
 ]

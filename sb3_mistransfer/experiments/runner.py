@@ -32,6 +32,7 @@ from sb3_mistransfer.experiments.results import (
     write_text,
 )
 from sb3_mistransfer.experiments.runs import (
+    RESULT_FIELDS,
     SINGLE_THREAD_ENV,
     Outcome,
     RunJob,
@@ -39,6 +40,7 @@ from sb3_mistransfer.experiments.runs import (
     execute,
     learner_kwargs,
     resolve_scenario,
+    result_config,
     run_header,
     run_seeds,
     variant_config,
@@ -115,7 +117,9 @@ def _folder_config(scenario: Scenario, budget: int, smoke: bool, variants: Seque
         "headline": scenario.headline,
         "higher_is_better": scenario.higher_is_better,
         "checkpoints": list(scenario.checkpoints),
-        "panels": [{"column": p.column, "ylabel": p.ylabel, "x": p.x, "log": p.log} for p in scenario.panels],
+        "panels": [
+            {"column": p.column, "ylabel": p.ylabel, "x": p.x, "log": p.log, "smooth": p.smooth} for p in scenario.panels
+        ],
         "package_version": __version__,
         "variants": {v.key: variant_config(scenario, v) for v in variants},
         "variant_order": [v.key for v in scenario.variants],
@@ -132,8 +136,9 @@ def _merge_config(existing: dict[str, Any], new: dict[str, Any], out: Path) -> d
                 "use another --out folder (results of different settings are never mixed)"
             )
     for key, config in new["variants"].items():
-        if key in existing["variants"] and existing["variants"][key] != config:
-            changed = sorted(k for k in config if existing["variants"][key].get(k) != config[k])
+        before = existing["variants"].get(key)
+        if before is not None and result_config(before) != result_config(config):
+            changed = sorted(k for k in RESULT_FIELDS if before.get(k) != config[k])
             raise ScenarioError(
                 f"{out} holds runs of variant {key!r} with another configuration (differs in {changed}): "
                 "use another --out folder"
@@ -279,8 +284,8 @@ class ProcessBackend:
 class RayBackend:
     """
     Ray tasks of one CPU each, at most ``workers`` in flight (0: no limit beyond the cluster's CPUs). Connects to
-    the cluster at ``$RAY_ADDRESS`` when it is set, otherwise starts a local Ray instance with ``workers`` CPUs
-    (the package must be importable on every node).
+    the cluster at ``$RAY_ADDRESS`` when it is set, otherwise starts a local Ray instance with ``workers`` CPUs (0:
+    all of them). The package must be importable on every node; the source cache is each node's own.
 
     :param workers: concurrent tasks
     """
@@ -309,7 +314,7 @@ class RayBackend:
             if address:
                 ray.init(address=address, **options)
             else:
-                ray.init(num_cpus=max(self.workers, 1), **options)
+                ray.init(num_cpus=self.workers or None, **options)
             self._owns = True
         self._task = ray.remote(num_cpus=1, max_retries=0)(execute)
         return self

@@ -13,7 +13,7 @@ import os
 import time
 import traceback
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +54,6 @@ class RunJob:
     budget: int
     smoke: bool = False
     cache_dir: str | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -99,8 +96,12 @@ def target_kwargs(scenario: Scenario, variant: Variant) -> dict[str, Any]:
     return {**scenario.env_kwargs, **variant.env_kwargs}
 
 
+#: the fields of a variant's configuration that determine its results (the others are labels)
+RESULT_FIELDS = ("kind", "env_id", "env_kwargs", "sources", "params")
+
+
 def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
-    """:return: the resolved, JSON-able configuration of a variant (what identifies its runs)."""
+    """:return: the resolved, JSON-able configuration of a variant: its labels and :data:`RESULT_FIELDS`."""
     config: dict[str, Any] = {
         "label": variant.label,
         "role": variant.role,
@@ -118,6 +119,11 @@ def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
     return _plain(config)
 
 
+def result_config(config: Mapping[str, Any]) -> dict[str, Any]:
+    """:return: the part of a variant's configuration that determines its results."""
+    return {key: config[key] for key in RESULT_FIELDS}
+
+
 def _plain(value: Any) -> Any:
     return json.loads(json.dumps(value, allow_nan=False))
 
@@ -133,7 +139,7 @@ def run_header(job: RunJob, scenario: Scenario, variant: Variant) -> dict[str, A
         "learner_seed": learner_seed if variant.kind == "learner" else None,
         "budget": job.budget,
         "smoke": job.smoke,
-        "config": variant_config(scenario, variant),
+        "config": result_config(variant_config(scenario, variant)),
         "package_version": __version__,
     }
 
@@ -296,6 +302,7 @@ def execute(job: RunJob | SourceJob) -> Outcome:
 
 
 def _limit_threads() -> None:
+    """In a worker started with one BLAS/OpenMP thread, give torch one thread too (the policy is tiny)."""
     import torch
 
     if torch.get_num_threads() != 1 and os.environ.get("OMP_NUM_THREADS") == "1":
@@ -303,6 +310,7 @@ def _limit_threads() -> None:
 
 
 __all__ = [
+    "RESULT_FIELDS",
     "SINGLE_THREAD_ENV",
     "Outcome",
     "RunJob",
@@ -313,6 +321,7 @@ __all__ = [
     "learner_rows",
     "lqr_metrics",
     "resolve_scenario",
+    "result_config",
     "run_header",
     "run_seeds",
     "variant_config",

@@ -81,12 +81,15 @@ class Panel:
     :param ylabel: axis label
     :param x: ``"episodes"`` (target episodes) or ``"iteration"``
     :param log: logarithmic y-axis
+    :param smooth: if > 0, a per-batch column is drawn as the episode-weighted mean of the batches started within
+        the last ``smooth`` x budget target episodes (the label says so)
     """
 
     column: str
     ylabel: str
     x: str = "episodes"
     log: bool = False
+    smooth: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -110,8 +113,8 @@ class Scenario:
     :param higher_is_better: direction of the headline metric
     :param checkpoints: fractions of the budget at which the tables report the headline metric
     :param kind: ``"curves"`` or ``"step-sizes"`` (final value against the step size)
-    :param seconds_per_seed: measured wall time of one seed (all variants, default budget, one worker)
-    :param timing_note: how that time was measured
+    :param seconds_per_seed: measured CPU time of one seed (its sources and every runnable variant at the default
+        budget, one worker); ``list`` extrapolates the scenario's time from it
     """
 
     name: str
@@ -131,7 +134,6 @@ class Scenario:
     checkpoints: tuple[float, ...] = (0.2, 0.5, 1.0)
     kind: str = "curves"
     seconds_per_seed: float | None = None
-    timing_note: str = ""
 
     def __post_init__(self) -> None:
         keys = [v.key for v in self.variants]
@@ -245,6 +247,7 @@ LQR_TRANSFER_SCENARIO = Scenario(
     panels=(Panel("distance", "|theta - K*|"),),
     headline="distance",
     higher_is_better=False,
+    seconds_per_seed=17.6,
 )
 
 LQR_SAMPLE_REUSE_SCENARIO = Scenario(
@@ -269,6 +272,7 @@ LQR_SAMPLE_REUSE_SCENARIO = Scenario(
     panels=(Panel("distance", "|theta - K*|"),),
     headline="distance",
     higher_is_better=False,
+    seconds_per_seed=5.5,
 )
 
 LQR_DIAGNOSTICS_SCENARIO = Scenario(
@@ -292,6 +296,7 @@ LQR_DIAGNOSTICS_SCENARIO = Scenario(
     ),
     headline="expected_return",
     higher_is_better=True,
+    seconds_per_seed=17.6,
 )
 
 LQR_SOURCE_DISTANCE_SCENARIO = Scenario(
@@ -325,6 +330,7 @@ LQR_SOURCE_DISTANCE_SCENARIO = Scenario(
     ),
     headline="distance",
     higher_is_better=False,
+    seconds_per_seed=14.9,
 )
 
 #: step sizes of the sweep: SGD around the paper's 1e-5, Adam on its own (parameter-space) scale
@@ -391,6 +397,7 @@ LQR_STEP_SIZES_SCENARIO = Scenario(
     headline="distance",
     higher_is_better=False,
     kind="step-sizes",
+    seconds_per_seed=164.0,
 )
 
 # -- Cart-pole (Section 6.2, Appendix D.2) ----------------------------------------------------------------------------
@@ -500,7 +507,7 @@ CARTPOLE_SCENARIO = Scenario(
     budget=300,
     seeds=10,
     panels=(
-        Panel("batch_return", "return"),
+        Panel("batch_return", "return", smooth=0.05),
         Panel("ess", "ESS", log=True),
         Panel("batch_episodes", "episodes per iteration", x="iteration"),
         Panel("weights_mean", "mean importance weight"),
@@ -508,6 +515,7 @@ CARTPOLE_SCENARIO = Scenario(
     ),
     headline="batch_return",
     higher_is_better=True,
+    seconds_per_seed=66.0,
 )
 
 # -- Minigolf (Section 6.3, Appendix D.3) -----------------------------------------------------------------------------
@@ -563,7 +571,7 @@ MINIGOLF_SCENARIO = Scenario(
     budget=300,
     seeds=10,
     panels=(
-        Panel("batch_return", "return"),
+        Panel("batch_return", "return", smooth=0.05),
         Panel("ess", "ESS", log=True),
         Panel("batch_episodes", "episodes per iteration", x="iteration"),
         Panel("weights_mean", "mean importance weight"),
@@ -571,6 +579,7 @@ MINIGOLF_SCENARIO = Scenario(
     ),
     headline="batch_return",
     higher_is_better=True,
+    seconds_per_seed=8.9,
 )
 
 SCENARIOS: dict[str, Scenario] = {

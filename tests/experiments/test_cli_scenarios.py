@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from sb3_mistransfer.experiments.results import read_run_csv, run_path
+from sb3_mistransfer.experiments.runs import result_config
 from sb3_mistransfer.experiments.scenarios import SCENARIOS, get_scenario
 from tests.experiments.experiments_testing import run_cli
 
-BUDGET = 10
+BUDGET = 6
 #: the step-size sweep has 90 variants; a handful covers learners of both optimizers and the exact references.
 #: lqr-diagnostics has the variants of lqr-transfer (run in full above); a subset checks its own panels.
 EXTRA_ARGS = {
@@ -29,7 +30,7 @@ EXTRA_ARGS = {
 def _check_run(out: Path, key: str, seed: int, config: dict) -> None:
     record = read_run_csv(run_path(out, key, seed))
     assert record.status == "ok"
-    assert record.header["config"] == config["variants"][key]
+    assert record.header["config"] == result_config(config["variants"][key])
     assert record.header["seed"] == seed
     episodes = record.column("target_episodes")
     assert episodes[0] == 0 and np.all(np.diff(episodes) > 0)

@@ -15,6 +15,7 @@ from sb3_mistransfer.experiments.results import (
     step_values,
     t_band,
     value_at,
+    windowed_values,
 )
 
 HEADER = {"scenario": "s", "variant": "v", "seed": 3}
@@ -78,9 +79,12 @@ def test_curves_are_step_functions_of_target_episodes(tmp_path: Path) -> None:
     np.testing.assert_array_equal(by_iteration[:3], [5, 5, 20])
     assert np.isnan(by_iteration[3:]).all()  # no batch after the last parameters, nothing past the last iteration
     assert value_at(record, "metric", 7) == 1 / 3
-    # Episode-weighted mean of the batches started within [12 - 12, 12): (5 * -10 + 5 * -6 + 20 * -2) / 30.
+    # Episode-weighted mean of the batches started within [12 - 12, 12]: (5 * -10 + 5 * -6 + 20 * -2) / 30.
     assert value_at(record, "batch_return", 12, window=12) == pytest.approx((5 * -10 + 5 * -6 + 20 * -2) / 30)
-    assert value_at(record, "batch_return", 12, window=1) == -2.0  # only the batch started at 10
+    assert value_at(record, "batch_return", 12, window=7) == pytest.approx((5 * -6 + 20 * -2) / 25)  # from 5
+    assert value_at(record, "batch_return", 12, window=1) == -2.0  # none started in [11, 12]: the step value
+    smoothed = windowed_values(record, "batch_return", np.array([0.0, 5.0, 9.0, 30.0]), window=5)
+    np.testing.assert_allclose(smoothed, [-10, (5 * -10 + 5 * -6) / 10, -6, -2])
 
 
 def test_student_t_bands_match_scipy() -> None:

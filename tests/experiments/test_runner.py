@@ -10,7 +10,7 @@ import pytest
 
 from sb3_mistransfer.experiments.results import read_run_csv, run_path
 from sb3_mistransfer.experiments.runner import run_scenario, unavailable_reason
-from sb3_mistransfer.experiments.scenarios import ScenarioError, get_scenario
+from sb3_mistransfer.experiments.scenarios import SCENARIOS, Scenario, ScenarioError, get_scenario
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from tests.experiments.experiments_testing import csv_files, run_cli, timing_free, without_timing
 
@@ -57,7 +57,9 @@ def test_resume_skips_finished_runs_and_redoes_half_written_ones(tmp_path: Path,
     assert status == 0 and "0 runs done" in stdout and "7 already finished" in stdout
 
 
-def test_a_folder_of_other_settings_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_folder_of_other_settings_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     out = tmp_path / "reuse"
     assert _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1")[0] == 0
     before = {p: (out / p).read_text() for p in csv_files(out)}
@@ -65,6 +67,22 @@ def test_a_folder_of_other_settings_is_refused(tmp_path: Path, capsys: pytest.Ca
     assert status == 2 and "budget = 20" in stderr and "another --out" in stderr
     status, _, stderr = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1", "--smoke")
     assert status == 2 and "smoke" in stderr
+    scenario = SCENARIOS["lqr-sample-reuse"]
+    variant = scenario.variant("pdcv-sr")
+
+    def edited(**changes: object) -> Scenario:
+        others = tuple(v for v in scenario.variants if v.key != "pdcv-sr")
+        return replace(scenario, variants=(replace(variant, **changes), *others))  # type: ignore[arg-type]
+
+    # A new label is not a new configuration: the finished runs are kept.
+    monkeypatch.setitem(SCENARIOS, "lqr-sample-reuse", edited(label="renamed"))
+    status, stdout, _ = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1")
+    assert status == 0 and "3 already finished" in stdout
+    assert json.loads((out / "config.json").read_text())["variants"]["pdcv-sr"]["label"] == "renamed"
+    # Another step size is: refused, naming the variant and what differs.
+    monkeypatch.setitem(SCENARIOS, "lqr-sample-reuse", edited(params={"learning_rate": 1e-6}))
+    status, _, stderr = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1")
+    assert status == 2 and "variant 'pdcv-sr' with another configuration (differs in ['params'])" in stderr
     assert {p: (out / p).read_text() for p in csv_files(out)} == before
 
 

@@ -49,7 +49,7 @@ def _colors(n: int) -> list[Any]:
 
 def _grid(runs: Sequence[RunRecord], budget: int, x: str) -> np.ndarray:
     if x == "iteration":
-        last = max((int(r.column("iteration")[-1]) for r in runs), default=0)
+        last = max((int(r.column("iteration")[-1]) for r in runs if r.column("iteration").size), default=0)
         return np.arange(last + 1, dtype=np.float64)
     return np.linspace(0.0, float(budget), min(budget, 250) + 1)
 

@@ -163,11 +163,13 @@ class IterationRecorder(BaseCallback):
         """Close the open row and add the final parameters (idempotent; call it after ``learn`` raised, too)."""
         if self._finished:
             return
+        self._finished = True
+        if getattr(self, "model", None) is None:  # learn() failed before the callback was set up
+            return
         self._close_row()
         row = self._policy_row()
         row["wall_time"] = time.perf_counter() - self._start
         self.rows.append(row)
-        self._finished = True
 
 
 __all__ = ["IterationRecorder", "ParameterTracker", "PolicyMetrics"]

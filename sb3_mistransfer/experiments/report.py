@@ -120,13 +120,21 @@ def curves_tables(config: dict[str, Any], runs: dict[str, list[RunRecord]]) -> l
         meta, records = config["variants"][key], runs[key]
         cells = [_cell([value_at(r, column, c, window) for r in records]) for c in checkpoints]
         divergences = sum(diverged(r) for r in records)
+        errors = sum(r.status == "error" for r in records)
         seconds = float(np.mean([r.cpu_time for r in records]))
         rows.append(
-            [meta["label"], meta["role"], str(len(records)), *cells, f"{divergences}/{len(records)}", _fmt(seconds, 2)]
+            [
+                meta["label"],
+                meta["role"],
+                str(len(records)),
+                *cells,
+                f"{divergences}/{len(records)}",
+                f"{errors}/{len(records)}",
+                _fmt(seconds, 2),
+            ]
         )
-    headline = _table(
-        ["variant", "role", "runs", *[f"after {c} episodes" for c in checkpoints], "diverged", "CPU s per run"], rows
-    )
+    checkpoint_names = [f"after {c} episodes" for c in checkpoints]
+    headline = _table(["variant", "role", "runs", *checkpoint_names, "diverged", "errors", "CPU s per run"], rows)
     tables = [(f"{what} ({better} is better), mean ± Student-t 95% half-width over seeds", headline)]
 
     sampling = []
@@ -135,7 +143,7 @@ def curves_tables(config: dict[str, Any], runs: dict[str, list[RunRecord]]) -> l
         if meta["kind"] != "learner":
             continue
         iterations = [float(np.isfinite(r.column("batch_episodes")).sum()) for r in records]
-        batches = [float(np.nanmean(r.column("batch_episodes"))) for r in records]
+        batches = [_finite_mean(r.column("batch_episodes")) for r in records]
         ess = [_last_finite(r.column("ess")) for r in records]
         share = [_last_finite(r.column("share_target")) for r in records]
         sampling.append([meta["label"], _cell(iterations), _cell(batches), _cell(ess), _cell(share)])
@@ -150,6 +158,11 @@ def curves_tables(config: dict[str, Any], runs: dict[str, list[RunRecord]]) -> l
     if paired is not None:
         tables.append(paired)
     return tables
+
+
+def _finite_mean(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else math.nan
 
 
 def _last_finite(values: np.ndarray) -> float:
@@ -254,6 +267,11 @@ def build_report(folder: Path, allow_incomplete: bool = False) -> ScenarioReport
     report.tables = step_size_tables(config, runs) if config["kind"] == "step-sizes" else curves_tables(config, runs)
     for key, reason in config.get("unavailable", {}).items():
         report.notes.append(f"Not run (unavailable in this version): `{key}`: {reason}")
+    for key, records in runs.items():
+        messages = sorted({str(r.footer.get("message", "")) for r in records if r.status == "error"})
+        for message in messages:
+            count = sum(r.status == "error" and r.footer.get("message") == message for r in records)
+            report.notes.append(f"`{key}`: {count} run(s) stopped by an error (curves end there): {message}")
     wall = sum(r.wall_time for records in runs.values() for r in records)
     cpu = sum(r.cpu_time for records in runs.values() for r in records)
     count = sum(len(v) for v in runs.values())

@@ -213,15 +213,19 @@ def step_values(record: RunRecord, column: str, grid: np.ndarray, x: str = "targ
     :param column: CSV column
     :param grid: ``(G,)`` increasing x values
     :param x: ``"target_episodes"`` or ``"iteration"``
-    :return: ``(G,)`` values (NaN before the first defined row, and beyond the last row when ``x`` is iterations)
+    :return: ``(G,)`` values (NaN before the first defined row, and beyond the last row when ``x`` is iterations or
+        an error stopped the run; a diverged run keeps its last parameters)
     """
     xs, ys = record.column(x), record.column(column)
+    last = xs[-1] if xs.size else -np.inf
     keep = np.isfinite(ys)
     xs, ys = xs[keep], ys[keep]
     index = np.searchsorted(xs, grid, side="right") - 1
     out = np.where(index >= 0, ys[np.clip(index, 0, None)] if ys.size else np.nan, np.nan)
     if x == "iteration" and xs.size:
-        out = np.where(grid > xs[-1], np.nan, out)
+        out = np.where(grid > xs[-1], np.nan, out)  # nothing past the last iteration that has a value
+    if record.status == "error":
+        out = np.where(grid > last, np.nan, out)  # nothing past the point where an error stopped the run
     return out
 
 

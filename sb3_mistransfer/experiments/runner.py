@@ -38,7 +38,6 @@ from sb3_mistransfer.experiments.runs import (
     RunJob,
     SourceJob,
     execute,
-    learner_kwargs,
     resolve_scenario,
     result_config,
     run_header,
@@ -65,7 +64,7 @@ def unavailable_reason(scenario: Scenario, variant: Variant) -> str | None:
     from sb3_mistransfer.mis_gpomdp import MISGPOMDP
     from sb3_mistransfer.mis_gpomdp.config import validate_hyperparameters
 
-    kwargs = learner_kwargs(scenario, variant, run_seeds(0)[0])
+    kwargs = scenario.learner_params(variant)
     try:
         model = MISGPOMDP("LinearPolicy", None, _init_setup_model=False, **kwargs)
         validate_hyperparameters(model)
@@ -387,6 +386,7 @@ class RunSummary:
     out: Path
     completed: list[str] = field(default_factory=list)
     diverged: list[str] = field(default_factory=list)
+    stopped: dict[str, str] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
     unavailable: dict[str, str] = field(default_factory=dict)
@@ -450,7 +450,7 @@ def _log_invocation(out: Path, summary: RunSummary, backend: str, workers: int) 
         "backend": backend,
         "workers": workers,
         "cpu_count": os.cpu_count(),
-        "runs": len(summary.completed) + len(summary.diverged),
+        "runs": len(summary.completed) + len(summary.diverged) + len(summary.stopped),
         "failed": len(summary.failed),
     }
     path = out / LOG_FILE
@@ -467,7 +467,11 @@ def _record(outcome: Outcome, plan: RunPlan, summary: RunSummary, bar: Progress)
     elif isinstance(outcome.job, RunJob):
         assert outcome.csv is not None
         write_text(run_path(plan.out, outcome.job.variant, outcome.job.seed), outcome.csv)
-        (summary.diverged if outcome.status == "diverged" else summary.completed).append(label)
+        if outcome.status == "error":
+            summary.stopped[label] = outcome.message
+            bar.write(f"{label} stopped by an error (recorded in its CSV): {outcome.message}")
+        else:
+            (summary.diverged if outcome.status == "diverged" else summary.completed).append(label)
     bar.update(f"{label} {outcome.status} {outcome.seconds:.1f} s")
 
 
@@ -494,11 +498,13 @@ def run_scenario(
 
 def describe_summary(summary: RunSummary, scenario: str) -> Iterable[str]:
     """:return: the lines printed after a run."""
+    done = len(summary.completed) + len(summary.diverged) + len(summary.stopped)
     yield (
-        f"{scenario}: {len(summary.completed) + len(summary.diverged)} runs done "
-        f"({len(summary.diverged)} diverged), {len(summary.skipped)} already finished, {len(summary.failed)} failed "
-        f"in {summary.seconds:.1f} s -> {summary.out}"
+        f"{scenario}: {done} runs done ({len(summary.diverged)} diverged, {len(summary.stopped)} stopped by an error), "
+        f"{len(summary.skipped)} already finished, {len(summary.failed)} failed in {summary.seconds:.1f} s -> {summary.out}"
     )
+    for label, message in summary.stopped.items():
+        yield f"  stopped by an error (recorded; its curve ends there): {label}: {message}"
     for key, reason in summary.unavailable.items():
         yield f"  unavailable in this version, not run: {key} ({reason})"
     for label in summary.failed:

@@ -26,7 +26,7 @@ from sb3_mistransfer.common.linear_gaussian import PAPER_LOG_STD
 from sb3_mistransfer.dataset import TrajectoryDataset
 from sb3_mistransfer.experiments.recording import IterationRecorder, PolicyMetrics
 from sb3_mistransfer.experiments.results import format_run_csv
-from sb3_mistransfer.experiments.scenarios import SOURCE_TASKS, Scenario, Variant, get_scenario
+from sb3_mistransfer.experiments.scenarios import Scenario, Variant, get_scenario
 from sb3_mistransfer.experiments.smoke import smoke_scenario
 from sb3_mistransfer.experiments.sources import load_or_build
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
@@ -74,6 +74,7 @@ class Outcome:
     job: RunJob | SourceJob
     csv: str | None = None
     status: str = "ok"
+    message: str = ""
     error: str | None = None
     seconds: float = 0.0
     cpu_seconds: float = 0.0
@@ -142,23 +143,6 @@ def run_header(job: RunJob, scenario: Scenario, variant: Variant) -> dict[str, A
         "config": result_config(variant_config(scenario, variant)),
         "package_version": __version__,
     }
-
-
-def _resolve_placeholders(value: Any, source_tasks: list[dict[str, Any]]) -> Any:
-    if isinstance(value, str) and value == SOURCE_TASKS:
-        return [dict(t) for t in source_tasks]
-    if isinstance(value, Mapping):
-        return {k: _resolve_placeholders(v, source_tasks) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_resolve_placeholders(v, source_tasks) for v in value]
-    return value
-
-
-def learner_kwargs(scenario: Scenario, variant: Variant, source_seed: int) -> dict[str, Any]:
-    """:return: the MISGPOMDP kwargs of a learner variant, with the run's source tasks filled in."""
-    params = scenario.learner_params(variant)
-    tasks = scenario.sources[variant.sources].tasks(source_seed) if variant.sources is not None else []
-    return _resolve_placeholders(params, tasks)
 
 
 def lqr_metrics(env: gym.Env, policy_std: float) -> PolicyMetrics | None:
@@ -233,11 +217,26 @@ def _is_divergence(error: BaseException) -> bool:
     return isinstance(error, OverflowError | FloatingPointError) or (isinstance(error, ValueError) and "finite" in str(error))
 
 
+def _stopped(error: BaseException) -> tuple[str, str]:
+    """
+    :return: the status of a run stopped by ``error``: ``"diverged"`` (a non-finite gradient: the step size is too
+        large) or ``"error"`` (the library refused the data, e.g. a model estimator that cannot explain a target
+        transition); anything else is a bug and is raised again
+    """
+    if _is_divergence(error):
+        return "diverged", f"{type(error).__name__}: {error}"
+    if isinstance(error, ValueError):
+        return "error", f"{type(error).__name__}: {error}"
+    raise error
+
+
 def learner_rows(job: RunJob, scenario: Scenario, variant: Variant) -> tuple[list[dict[str, float]], str, str, dict[str, Any]]:
     """
     One MISGPOMDP run until ``job.budget`` target episodes.
 
-    :return: rows, status (``"ok"`` or ``"diverged"``: a non-finite gradient stopped it), message, extra header info
+    :return: rows, status (``"ok"``; ``"diverged"``: a non-finite gradient stopped it; ``"error"``: the library
+        refused its data with a ``ValueError``, e.g. an estimated model that cannot explain a transition), message,
+        extra header info
     """
     source_seed, learner_seed = run_seeds(job.seed)
     sources: TrajectoryDataset | None = None
@@ -246,28 +245,28 @@ def learner_rows(job: RunJob, scenario: Scenario, variant: Variant) -> tuple[lis
         cache_dir = None if job.cache_dir is None else Path(job.cache_dir)
         sources, cache = load_or_build(scenario.sources[variant.sources], source_seed, cache_dir)
         info["source_cache"] = Path(cache["path"]).name
-    params = learner_kwargs(scenario, variant, source_seed)
+    params = scenario.learner_params(variant)
     env = gym.make(scenario.env_id, **target_kwargs(scenario, variant))
-    model = MISGPOMDP("LinearPolicy", env, sources=sources, seed=learner_seed, **params)
-    buffer = model.trajectory_buffer
-    assert buffer is not None
-    n_source_tasks = len(buffer.task_keys) - 1 if model.is_transfer else 0
-    info["source_tasks"] = [json.loads(key) for key in buffer.task_keys[1:]] if model.is_transfer else []
-    recorder = IterationRecorder(job.budget, lqr_metrics(env, _policy_std(params)), n_source_tasks)
-    largest_batch = max(
-        int(params.get("batch_episodes", 10)), int(params.get("n_min", 1)), math.ceil(params.get("ess_min", 1))
-    )
-    # An upper bound only: the recorder stops learning once the budget of target episodes is spent.
-    total_timesteps = (job.budget + 2 * largest_batch) * buffer.horizon + 1
+    recorder: IterationRecorder | None = None
     status, message = "ok", ""
     try:
+        model = MISGPOMDP("LinearPolicy", env, sources=sources, seed=learner_seed, **params)
+        buffer = model.trajectory_buffer
+        assert buffer is not None
+        n_source_tasks = len(buffer.task_keys) - 1 if model.is_transfer else 0
+        info["source_tasks"] = [json.loads(key) for key in buffer.task_keys[1:]] if model.is_transfer else []
+        recorder = IterationRecorder(job.budget, lqr_metrics(env, _policy_std(params)), n_source_tasks)
+        largest_batch = max(
+            int(params.get("batch_episodes", 10)), int(params.get("n_min", 1)), math.ceil(params.get("ess_min", 1))
+        )
+        # An upper bound only: the recorder stops learning once the budget of target episodes is spent.
+        total_timesteps = (job.budget + 2 * largest_batch) * buffer.horizon + 1
         model.learn(total_timesteps=total_timesteps, callback=recorder)
     except Exception as error:
-        if not _is_divergence(error):
-            raise
-        status, message = "diverged", f"{type(error).__name__}: {error}"
-        recorder.finish()
-    return recorder.rows, status, message, info
+        status, message = _stopped(error)
+        if recorder is not None:
+            recorder.finish()
+    return ([] if recorder is None else recorder.rows), status, message, info
 
 
 def execute(job: RunJob | SourceJob) -> Outcome:
@@ -295,7 +294,8 @@ def execute(job: RunJob | SourceJob) -> Outcome:
             header.update(info)
         seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         footer = {"status": status, "message": message, "wall_time": seconds, "cpu_time": cpu}
-        return Outcome(job=job, csv=format_run_csv(header, rows, footer), status=status, seconds=seconds, cpu_seconds=cpu)
+        csv = format_run_csv(header, rows, footer)
+        return Outcome(job=job, csv=csv, status=status, message=message, seconds=seconds, cpu_seconds=cpu)
     except Exception as error:  # reported by the driver, which goes on with the other runs
         detail = "".join(traceback.format_exception(type(error), error, error.__traceback__))
         return Outcome(job=job, status="error", error=detail, seconds=time.perf_counter() - start)
@@ -317,7 +317,6 @@ __all__ = [
     "SourceJob",
     "exact_gradient_rows",
     "execute",
-    "learner_kwargs",
     "learner_rows",
     "lqr_metrics",
     "resolve_scenario",

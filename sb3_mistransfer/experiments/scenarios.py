@@ -26,10 +26,6 @@ class ScenarioError(ValueError):
     """A scenario cannot be run or reported as asked (misconfigured variant, folder of another configuration)."""
 
 
-#: placeholder in ``model_estimator_kwargs``: replaced by the run's source tasks (``gym.make`` kwargs)
-SOURCE_TASKS = "$source_tasks"
-
-
 @dataclass(frozen=True)
 class Variant:
     """
@@ -428,26 +424,26 @@ def _cartpole_sources(task_kwargs: Mapping[str, Any] | None = None) -> GPOMDPIte
     )
 
 
-#: the model-estimation variants of Fig. 2 (name, label, model_estimator, kwargs, source_models), as MISGPOMDP
-#: arguments; the GP settings of Appendix D.2 / D.3 (squared-exponential kernel, rho = 1, Lambda = I, at most
-#: 250 / 1000 GP points, R = 20 / 50 simulated trajectories for the RKHS objective, R = 40 for the discrete bound)
+#: the model-estimation variants of Fig. 2 (key, label, model_estimator, model_estimator_kwargs, source_models), as
+#: MISGPOMDP arguments, with the settings of Appendix D: squared-exponential GP kernel with rho = 1 and Lambda = I
+#: (cart-pole) or hyper-parameters tuned on the source samples (minigolf), at most 250 / 1000 GP points, R = 20 / 50
+#: simulated trajectories for the RKHS objective (with the paper's rebalanced coefficients on cart-pole), R = 40 for
+#: the discrete bound, whose candidates are Appendix D.2's set (cart-pole) or the run's source tasks (minigolf)
+CARTPOLE_GP = {"rho": 1.0, "lengthscales": 1.0, "max_gp_samples": 250}
+CARTPOLE_RKHS = {**CARTPOLE_GP, "n_sim": 20, "coefficients": "rebalanced"}
 CARTPOLE_MODEL_VARIANTS: tuple[tuple[str, str, str, dict[str, Any], str], ...] = (
     ("discrete", "discrete models", "discrete", {"candidates": list(CARTPOLE_CANDIDATES), "n_sim": 40}, "known"),
-    ("gp", "GP plug-in", "gp", {"rho": 1.0, "length_scale": 1.0, "max_gp_samples": 250}, "known"),
-    ("rkhs", "RKHS (MSE-aware)", "rkhs", {"rho": 1.0, "length_scale": 1.0, "max_gp_samples": 250, "n_sim": 20}, "known"),
-    (
-        "estimated-sources",
-        "RKHS, estimated source models",
-        "rkhs",
-        {"rho": 1.0, "length_scale": 1.0, "max_gp_samples": 250, "n_sim": 20},
-        "estimated",
-    ),
+    ("gp", "GP plug-in", "gp", CARTPOLE_GP, "known"),
+    ("rkhs", "RKHS (MSE-aware)", "rkhs", CARTPOLE_RKHS, "known"),
+    ("estimated-sources", "RKHS, estimated source models", "rkhs", CARTPOLE_RKHS, "estimated"),
 )
+MINIGOLF_GP = {"fit_hyperparameters": "sources", "max_gp_samples": 1000}
+MINIGOLF_RKHS = {**MINIGOLF_GP, "n_sim": 50}
 MINIGOLF_MODEL_VARIANTS: tuple[tuple[str, str, str, dict[str, Any], str], ...] = (
-    ("discrete", "discrete models", "discrete", {"candidates": SOURCE_TASKS, "n_sim": 40}, "known"),
-    ("gp", "GP plug-in", "gp", {"max_gp_samples": 1000}, "known"),
-    ("rkhs", "RKHS (MSE-aware)", "rkhs", {"max_gp_samples": 1000, "n_sim": 50}, "known"),
-    ("estimated-sources", "RKHS, estimated source models", "rkhs", {"max_gp_samples": 1000, "n_sim": 50}, "estimated"),
+    ("discrete", "discrete models", "discrete", {"candidates": "sources", "n_sim": 40}, "known"),
+    ("gp", "GP plug-in", "gp", MINIGOLF_GP, "known"),
+    ("rkhs", "RKHS (MSE-aware)", "rkhs", MINIGOLF_RKHS, "known"),
+    ("estimated-sources", "RKHS, estimated source models", "rkhs", MINIGOLF_RKHS, "estimated"),
 )
 
 
@@ -606,4 +602,4 @@ def get_scenario(name: str) -> Scenario:
     return SCENARIOS[name]
 
 
-__all__ = ["SCENARIOS", "SOURCE_TASKS", "Panel", "Scenario", "ScenarioError", "Variant", "get_scenario"]
+__all__ = ["SCENARIOS", "Panel", "Scenario", "ScenarioError", "Variant", "get_scenario"]

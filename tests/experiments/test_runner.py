@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sb3_mistransfer.experiments.results import read_run_csv, run_path
+from sb3_mistransfer.experiments.results import read_run_csv, run_path, step_values
 from sb3_mistransfer.experiments.runner import run_scenario, unavailable_reason
 from sb3_mistransfer.experiments.scenarios import SCENARIOS, Scenario, ScenarioError, get_scenario
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from tests.experiments.experiments_testing import csv_files, run_cli, timing_free, without_timing
 
 #: a cheap configuration: no sources, three kinds of runs (MIS learner, GPOMDP, exact gradient)
-SAMPLE_REUSE = ["lqr-sample-reuse", "--variants", "pdcv-sr", "gpomdp-10", "exact-10", "--budget", "20", "--workers", "0"]
+SAMPLE_REUSE = ["lqr-sample-reuse", "--variants", "pdcv-sr", "gpomdp-10", "exact-10", "--workers", "0", "--budget", "20"]
 #: with sources (smoke size) for the backend comparisons
 TRANSFER = ["lqr-transfer", "--variants", "pdcv", "gpomdp-5", "--budget", "10", "--smoke", "--seeds", "2"]
 
@@ -63,7 +63,7 @@ def test_a_folder_of_other_settings_is_refused(
     out = tmp_path / "reuse"
     assert _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1")[0] == 0
     before = {p: (out / p).read_text() for p in csv_files(out)}
-    status, _, stderr = _run(capsys, out, *SAMPLE_REUSE[:-4], "--budget", "30", "--workers", "0", "--seeds", "1")
+    status, _, stderr = _run(capsys, out, *SAMPLE_REUSE, "--budget", "30", "--seeds", "1")
     assert status == 2 and "budget = 20" in stderr and "another --out" in stderr
     status, _, stderr = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1", "--smoke")
     assert status == 2 and "smoke" in stderr
@@ -103,7 +103,7 @@ def test_plot_and_report_name_the_incomplete_runs(tmp_path: Path, capsys: pytest
     assert status == 0 and (out / "lqr-sample-reuse.png").exists()
 
 
-def test_a_diverging_run_is_recorded_and_a_failing_one_retried(
+def test_diverging_and_stopped_runs_are_recorded_and_failing_ones_retried(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out = tmp_path / "reuse"
@@ -116,7 +116,7 @@ def test_a_diverging_run_is_recorded_and_a_failing_one_retried(
 
     monkeypatch.setattr(MISGPOMDP, "train", diverge_at_second_step)
     status, stdout, _ = _run(capsys, out, *SAMPLE_REUSE, "--seeds", "1")
-    assert status == 0 and "(2 diverged)" in stdout
+    assert status == 0 and "(2 diverged, 0 stopped by an error)" in stdout
     record = read_run_csv(run_path(out, "pdcv-sr", 0))
     assert record.status == "diverged" and "not finite" in record.footer["message"]
     # Rows: the step taken, the batch whose step failed (no step statistics) and the final parameters.
@@ -124,6 +124,38 @@ def test_a_diverging_run_is_recorded_and_a_failing_one_retried(
     assert record.columns["batch_episodes"].tolist()[:2] == [10, 10]
     assert np.isfinite(record.columns["ess"][0]) and np.isnan(record.columns["ess"][1])
     assert record.columns["theta_0"][2] == record.columns["theta_0"][1]  # the failed step did not move theta
+    # A diverged run keeps its last parameters up to the budget (its distance counts in the means).
+    assert step_values(record, "distance", np.array([20.0]))[0] == record.columns["distance"][2]
+
+    def refuse_data(self: MISGPOMDP) -> None:
+        if self._n_updates == 1:
+            raise ValueError("every candidate gives zero density to some target transition")
+        train(self)
+
+    # The library refusing the data (a ValueError) stops the run; it is recorded and its curve ends there.
+    monkeypatch.setattr(MISGPOMDP, "train", refuse_data)
+    stopped = tmp_path / "stopped"
+    status, stdout, _ = _run(capsys, stopped, *SAMPLE_REUSE, "--budget", "30", "--seeds", "1")
+    assert status == 0 and "(0 diverged, 2 stopped by an error)" in stdout
+    assert "pdcv-sr/seed-000: ValueError: every candidate gives zero density" in stdout
+    record = read_run_csv(run_path(stopped, "pdcv-sr", 0))
+    assert record.status == "error" and record.columns["target_episodes"].tolist() == [0, 10, 20]
+    np.testing.assert_array_equal(np.isnan(step_values(record, "distance", np.array([10.0, 20.0, 30.0]))), [0, 0, 1])
+    status, stdout, _ = run_cli(capsys, "report", str(stopped))
+    assert status == 0 and "`pdcv-sr`: 1 run(s) stopped by an error" in stdout and "| 1/1 |" in stdout
+
+    def refuse_at_construction(self: MISGPOMDP) -> None:
+        raise ValueError("sources refused")
+
+    # Refused before the first batch: an empty but complete run, which plots and reports still handle.
+    monkeypatch.setattr(MISGPOMDP, "_setup_model", refuse_at_construction)
+    empty = tmp_path / "empty"
+    assert _run(capsys, empty, *SAMPLE_REUSE, "--seeds", "1")[0] == 0
+    assert read_run_csv(run_path(empty, "pdcv-sr", 0)).columns["iteration"].size == 0
+    for command in ("plot", "report"):
+        assert run_cli(capsys, command, str(empty))[0] == 0
+    monkeypatch.undo()
+    monkeypatch.setattr(MISGPOMDP, "train", train)
 
     def fail(self: MISGPOMDP) -> None:
         raise RuntimeError("a bug")

@@ -38,6 +38,7 @@ from sb3_mistransfer.experiments.runs import (
     RunJob,
     SourceJob,
     execute,
+    package_root,
     resolve_scenario,
     result_config,
     run_header,
@@ -303,19 +304,18 @@ class RayBackend:
     def __enter__(self) -> "RayBackend":
         ray = self.ray
         if not ray.is_initialized():
-            options: dict[str, Any] = {
-                "runtime_env": {"env_vars": dict(SINGLE_THREAD_ENV)},
-                "include_dashboard": False,
-                "log_to_driver": False,
-                "logging_level": "warning",
-            }
+            options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": "warning"}
             address = os.environ.get("RAY_ADDRESS")
             if address:
                 ray.init(address=address, **options)
             else:
                 ray.init(num_cpus=self.workers or None, **options)
             self._owns = True
-        self._task = ray.remote(num_cpus=1, max_retries=0)(execute)
+        # Workers import this process's copy of the package first (a local instance would otherwise import the
+        # installed one, which may be another version) and run with one BLAS/OpenMP thread.
+        path = os.pathsep.join(p for p in (package_root(), os.environ.get("PYTHONPATH", "")) if p)
+        runtime_env = {"env_vars": {**SINGLE_THREAD_ENV, "PYTHONPATH": path}}
+        self._task = ray.remote(num_cpus=1, max_retries=0, runtime_env=runtime_env)(execute)
         return self
 
     def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, trace: TracebackType | None) -> None:
@@ -392,6 +392,7 @@ class RunSummary:
     unavailable: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
     cpu_seconds: float = 0.0
+    worker_packages: set[str] = field(default_factory=set)
 
     @property
     def ok(self) -> bool:
@@ -461,6 +462,8 @@ def _log_invocation(out: Path, summary: RunSummary, backend: str, workers: int) 
 def _record(outcome: Outcome, plan: RunPlan, summary: RunSummary, bar: Progress) -> None:
     label = _job_label(outcome.job)
     summary.cpu_seconds += outcome.cpu_seconds
+    if outcome.package:
+        summary.worker_packages.add(outcome.package)
     if outcome.error is not None:
         summary.failed[label] = outcome.error
         bar.write(f"{label} failed:\n{outcome.error}")
@@ -509,6 +512,9 @@ def describe_summary(summary: RunSummary, scenario: str) -> Iterable[str]:
         yield f"  unavailable in this version, not run: {key} ({reason})"
     for label in summary.failed:
         yield f"  failed: {label} (not written; the next run retries it)"
+    others = sorted(summary.worker_packages - {package_root()})
+    if others:
+        yield f"  warning: workers imported sb3_mistransfer from {others}, this process from {package_root()}"
     if summary.ok:
         yield f"figures: python -m sb3_mistransfer.experiments plot {summary.out}"
 

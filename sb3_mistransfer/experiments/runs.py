@@ -78,6 +78,14 @@ class Outcome:
     error: str | None = None
     seconds: float = 0.0
     cpu_seconds: float = 0.0
+    package: str = ""
+
+
+def package_root() -> str:
+    """:return: the folder this process imports ``sb3_mistransfer`` (and ``envs``) from."""
+    import sb3_mistransfer
+
+    return str(Path(sb3_mistransfer.__file__).resolve().parents[1])
 
 
 def resolve_scenario(name: str, smoke: bool) -> Scenario:
@@ -277,6 +285,12 @@ def execute(job: RunJob | SourceJob) -> Outcome:
     :return: the outcome (errors are returned, not raised, with their traceback)
     """
     start, cpu_start = time.perf_counter(), time.process_time()
+    outcome = _execute(job, start, cpu_start)
+    outcome.package = package_root()
+    return outcome
+
+
+def _execute(job: RunJob | SourceJob, start: float, cpu_start: float) -> Outcome:
     try:
         _limit_threads()
         scenario = resolve_scenario(job.scenario, job.smoke)
@@ -319,6 +333,7 @@ __all__ = [
     "execute",
     "learner_rows",
     "lqr_metrics",
+    "package_root",
     "resolve_scenario",
     "result_config",
     "run_header",

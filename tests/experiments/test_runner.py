@@ -10,6 +10,7 @@ import pytest
 
 from sb3_mistransfer.experiments.results import read_run_csv, run_path, step_values
 from sb3_mistransfer.experiments.runner import run_scenario, unavailable_reason
+from sb3_mistransfer.experiments.runs import package_root
 from sb3_mistransfer.experiments.scenarios import SCENARIOS, Scenario, ScenarioError, get_scenario
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from tests.experiments.experiments_testing import csv_files, run_cli, timing_free, without_timing
@@ -203,11 +204,24 @@ def test_ray_backend_gives_the_results_of_the_process_backend(
     in_process_results: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.delenv("RAY_ADDRESS", raising=False)  # a local Ray instance
+    # From another folder: Ray workers must still import this copy of the package, not an installed one.
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "ray"
     # One Ray worker: a second one would only add a second interpreter start on a two-core machine.
-    argv = [*TRANSFER, "--workers", "1", "--backend", "ray", "--cache-dir", str(tmp_path / "cache")]
-    status, _, stderr = _run(capsys, out, *argv)
-    assert status == 0, stderr
+    summary = run_scenario(
+        TRANSFER[0],
+        out,
+        seeds=2,
+        workers=1,
+        budget=10,
+        backend="ray",
+        variants=TRANSFER[2:4],
+        smoke=True,
+        cache_dir=tmp_path / "cache",
+        progress=False,
+    )
+    assert summary.ok, summary.failed
+    assert summary.worker_packages == {package_root()}
     _assert_same_results(in_process_results, out)
 
 

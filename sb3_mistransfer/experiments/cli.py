@@ -60,9 +60,9 @@ def _list(args: argparse.Namespace) -> int:
     header = ["scenario", "paper", "variants", "seeds", "budget", "runs", "CPU per seed", f"total ({workers} workers)"]
     _print_table(header, scenario_rows(workers))
     print(
-        "\nDefaults of `run SCENARIO`. CPU per seed: measured for one seed (its sources and the variants that ran at "
-        "the time: the model-estimation ones were not available), one worker; the total divides seeds x CPU per seed "
-        "by the workers, i.e. assumes idle cores. Variants:"
+        "\nDefaults of `run SCENARIO`. CPU per seed: measured for one seed with one worker, its sources and every "
+        "variant included (the model-estimation ones too); the total divides seeds x CPU per seed by the workers, "
+        "i.e. assumes idle cores. Variants:"
     )
     for scenario in SCENARIOS.values():
         print(f"  {scenario.name}: " + ", ".join(_variant_names(scenario)))

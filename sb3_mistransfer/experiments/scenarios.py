@@ -511,7 +511,7 @@ CARTPOLE_SCENARIO = Scenario(
     ),
     headline="batch_return",
     higher_is_better=True,
-    seconds_per_seed=66.0,
+    seconds_per_seed=171.0,
 )
 
 # -- Minigolf (Section 6.3, Appendix D.3) -----------------------------------------------------------------------------
@@ -575,7 +575,7 @@ MINIGOLF_SCENARIO = Scenario(
     ),
     headline="batch_return",
     higher_is_better=True,
-    seconds_per_seed=8.9,
+    seconds_per_seed=88.0,
 )
 
 SCENARIOS: dict[str, Scenario] = {

@@ -389,6 +389,7 @@ class RunSummary:
     stopped: dict[str, str] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
+    redone: list[str] = field(default_factory=list)
     unavailable: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
     cpu_seconds: float = 0.0
@@ -420,7 +421,7 @@ def execute_plan(plan: RunPlan, workers: int | None = None, backend: str = "proc
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 0:
         raise ScenarioError(f"--workers must be >= 0, got {workers}")
-    summary = RunSummary(out=plan.out, skipped=list(plan.finished), unavailable=dict(plan.unavailable))
+    summary = RunSummary(out=plan.out, skipped=list(plan.finished), redone=list(plan.redo), unavailable=dict(plan.unavailable))
     plan.out.mkdir(parents=True, exist_ok=True)
     write_text(plan.out / CONFIG_FILE, json.dumps(plan.config, indent=2, sort_keys=True) + "\n")
     total = len(plan.source_jobs) + len(plan.jobs)
@@ -508,6 +509,8 @@ def describe_summary(summary: RunSummary, scenario: str) -> Iterable[str]:
     )
     for label, message in summary.stopped.items():
         yield f"  stopped by an error (recorded; its curve ends there): {label}: {message}"
+    if summary.redone:
+        yield f"  half-written runs found and run again: {', '.join(summary.redone)}"
     for key, reason in summary.unavailable.items():
         yield f"  unavailable in this version, not run: {key} ({reason})"
     for label in summary.failed:

@@ -43,6 +43,7 @@ def test_resume_skips_finished_runs_and_redoes_half_written_ones(tmp_path: Path,
     redone = {"pdcv-sr/seed-001", "gpomdp-10/seed-000"}
     new = {"pdcv-sr/seed-002", "gpomdp-10/seed-002"}
     assert set(summary.completed) == redone | new
+    assert summary.redone == ["pdcv-sr/seed-001"]  # the half-written one (the missing one is simply run)
     assert set(summary.skipped) == {"pdcv-sr/seed-000", "gpomdp-10/seed-001", "exact-10/seed-000"}
     for path, text in first.items():
         name = f"{path.parent.name}/{path.stem}"

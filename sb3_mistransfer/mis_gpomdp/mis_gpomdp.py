@@ -229,6 +229,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.batch_size_episodes = 0
         self.last_ess = float("nan")
         self._budget_steps: int | None = None
+        self.last_weights: np.ndarray | None = None
         self.trajectory_buffer: TrajectoryBuffer | None = None
         self.target_model_estimator: ModelEstimator | None = None
         if self.env is not None:
@@ -568,6 +569,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if not np.all(np.isfinite(gradient)):
             raise ValueError(f"the {self.estimator} gradient is not finite ({gradient}); check the data and the step size")
         self.last_ess = weights_ess(self.estimator_settings, weights)
+        self.last_weights = weights
         self.policy.optimizer.zero_grad()
         self.policy.set_gradient(gradient)
         self.policy.optimizer.step()
@@ -689,6 +691,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "_target",
             "_mid_episode",
             "_budget_steps",
+            "last_weights",
         ]
 
 

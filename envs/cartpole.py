@@ -80,6 +80,16 @@ class CartPoleModel(TransitionModel):
                 "noise_std must be 0 when pseudo_likelihood_std is set (the pseudo-likelihood option steps deterministically)"
             )
 
+    @property
+    def stochastic_coordinates(self) -> tuple[int, ...]:
+        """
+        Observation indices that carry the transition noise: the two velocities. The positions are a deterministic
+        function of the previous state, identical in every task, so ``log_prob`` leaves them out (they cancel in
+        every density ratio); estimated models of this family model the velocities only. The pseudo-likelihood
+        option weights all four components.
+        """
+        return (0, 1, 2, 3) if self.pseudo_likelihood_std is not None else (1, 3)
+
     def params(self) -> dict[str, Any]:
         return {
             "masscart": self.masscart,
@@ -175,6 +185,11 @@ class ContinuousCartPoleEnv(MisTransferEnv):
         self.observation_space = spaces.Box(-high, high, dtype=np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._task = self.transition_model.params()
+
+    @property
+    def stochastic_coordinates(self) -> tuple[int, ...]:
+        """Observation indices with transition noise (see :attr:`CartPoleModel.stochastic_coordinates`)."""
+        return self.transition_model.stochastic_coordinates
 
     def reward_fn(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         s, _, _ = self.transition_model._check(obs, actions, next_obs)

@@ -188,6 +188,8 @@ class MisTransferEnv(gym.Env[np.ndarray, np.ndarray]):
     gamma: float = 0.99
     #: horizon used by the closed forms when the env was not made through the registry
     default_horizon: int = 20
+    #: noise family that estimated models of this env should use (``None``: additive Gaussian)
+    transition_noise: str | None = None
 
     observation_space: spaces.Box
     action_space: spaces.Box
@@ -204,6 +206,15 @@ class MisTransferEnv(gym.Env[np.ndarray, np.ndarray]):
     def task(self) -> dict[str, Any]:
         """All task parameters (JSON-able), such that ``gym.make(id, **env.unwrapped.task)`` rebuilds this task."""
         return copy.deepcopy(self._task)
+
+    @property
+    def stochastic_coordinates(self) -> tuple[int, ...] | None:
+        """
+        Observation indices that carry the transition noise (``None``: all). The other coordinates must be a
+        deterministic function, identical in every task, of the state and these coordinates: they then cancel in
+        every density ratio, and ``transition_model.log_prob`` is the density of these coordinates only.
+        """
+        return None
 
     @property
     def state(self) -> np.ndarray | None:

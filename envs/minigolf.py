@@ -84,8 +84,12 @@ class MinigolfModel(TransitionModel):
         assert s2 is not None
         k = self._roll_scale(a)
         delta = s[:, 0] - s2[:, 0]
-        inside = (delta > 0.0) & (delta <= 4.0 * k * (1.0 + _SUPPORT_RTOL))
-        one_plus_eps = np.sqrt(np.clip(np.where(inside, delta / k, 1.0), 0.0, 4.0))
+        # x - x' is known only to a few ulps of x: a tiny roll (small k, or eps near -1) can round to 0, and a roll at
+        # eps = +1 can round past 4k; both are inside the support, evaluated at the nearest resolvable roll.
+        slack = 4.0 * np.spacing(np.maximum(np.abs(s[:, 0]), np.abs(s2[:, 0])))
+        inside = (delta > -slack) & (delta <= 4.0 * k * (1.0 + _SUPPORT_RTOL) + slack)
+        rolled = np.clip(delta, np.minimum(slack, 4.0 * k), 4.0 * k)
+        one_plus_eps = np.sqrt(np.clip(np.where(inside, rolled / k, 1.0), 0.0, 4.0))
         eps = one_plus_eps - 1.0
         sd = self.noise_std
         log_z = math.log(erf(1.0 / (sd * math.sqrt(2.0))))  # Z = P(|N(0, sigma²)| <= 1)
@@ -146,6 +150,9 @@ class MinigolfEnv(MisTransferEnv):
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012
     gamma = 1.0
     default_horizon = 20
+    #: noise family for estimated models of this env: ``sqrt(x - x')`` is its mean times ``1 + eps`` (not additive
+    #: Gaussian noise on ``x'``); ``sb3_mistransfer`` estimators read it to pick their likelihood
+    transition_noise = "minigolf"
     transition_model: MinigolfModel
 
     def __init__(

@@ -22,6 +22,7 @@ import numpy as np
 
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.linear_gaussian import density_family
+from sb3_mistransfer.common.tasks import env_identity
 
 FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
 FORMAT_VERSION = 1
@@ -489,6 +490,10 @@ def collect_dataset(
     a child of ``SeedSequence(seed)``, spawned again into one stream for the env (its first reset) and one for the
     policy sampler, so the dataset is reproducible and no two generators share a stream.
 
+    Each component records the task identity of its env (:mod:`sb3_mistransfer.common.tasks`: the env's
+    ``gym.make`` kwargs with the entry point's defaults, then its ``task`` attribute), which a learner compares with
+    its target's to tell its own dynamics from other tasks.
+
     :param env_id: gymnasium id (its package must be imported, e.g. ``import envs``)
     :param tasks: ``gym.make`` kwargs per source task (``max_episode_steps`` allowed)
     :param policy_params: flat behaviour parameters theta_j, one row per policy
@@ -529,9 +534,8 @@ def collect_dataset(
                     f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(policy_kwargs or {})} on "
                     f"{env_id} has {family.n_mean_params} parameters"
                 )
-            recorded_task = dict(
-                getattr(env.unwrapped, "task", {k: v for k, v in make_kwargs.items() if k != "max_episode_steps"})
-            )
+            # The task identity the learner compares with its target's (env.spec kwargs, then a `task` attribute).
+            recorded_task = env_identity(env)[1]
             for p, theta in enumerate(params):
                 # Independent streams for the env and the behaviour policy of each pair (never one integer twice).
                 env_seed, policy_seed = seeds[k * params.shape[0] + p].spawn(2)

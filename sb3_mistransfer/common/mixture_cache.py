@@ -162,7 +162,10 @@ class MixtureCache:
         model_prefix = np.stack([prefix_log_density(t.model.log_prob, obs, act, nxt, mask) for t in tasks], axis=2)
         own_policy = policy_prefix(prepared.family, prepared.meta.policy_params, obs, act, mask)
         own = own_policy[:, -1] + model_prefix[:, -1, prepared.task_index]
-        if not np.all(np.isfinite(own)):
+        # An *estimated* target model (refitted right after this batch) may give a new target batch zero density: that
+        # is a modelling failure, not data that contradict their metadata, so only exact densities are checked here.
+        estimated_target = prepared.is_target and not getattr(self.tasks[0].model, "fixed", True)
+        if not estimated_target and not np.all(np.isfinite(own)):
             meta = prepared.meta
             bad = int(np.flatnonzero(~np.isfinite(own))[0])
             raise ValueError(

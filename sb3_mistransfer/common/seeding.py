@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 #: consumers of a run's randomness, in spawn order (append only: reordering changes every seeded run)
-STREAMS = ("policy", "envs", "action_space", "model_estimator")
+STREAMS = ("policy", "envs", "action_space", "model_estimator", "source_models")
 
 
 @dataclass(frozen=True)

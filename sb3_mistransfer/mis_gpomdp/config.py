@@ -8,6 +8,7 @@ import torch as th
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
 from sb3_mistransfer.estimators import ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.models import make_model_estimator
+from sb3_mistransfer.models.source_models import source_model_settings
 
 if TYPE_CHECKING:
     from sb3_mistransfer.mis_gpomdp.mis_gpomdp import MISGPOMDP
@@ -46,6 +47,18 @@ def _positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+def _validate_source_models(model: "MISGPOMDP") -> None:
+    if model.source_models not in SOURCE_MODELS:
+        raise ValueError(f"unknown source_models {model.source_models!r}; expected one of {SOURCE_MODELS}")
+    if model.source_model_kwargs is not None:
+        if model.source_models != "estimated":
+            raise ValueError("source_model_kwargs is only used with source_models='estimated'")
+        if not isinstance(model.source_model_kwargs, dict):
+            raise TypeError(f"source_model_kwargs must be a dict, got {type(model.source_model_kwargs).__name__}")
+    if model.source_models == "estimated":
+        source_model_settings(model.source_model_kwargs)
+
+
 def validate_hyperparameters(model: "MISGPOMDP") -> None:
     """
     Check every hyper-parameter of ``model`` and normalise names in place (estimator, optimizer).
@@ -78,10 +91,7 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
         raise ValueError(f"unknown baseline {model.baseline!r}; expected one of {BASELINES}")
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
     make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
-    if model.source_models not in SOURCE_MODELS:
-        raise ValueError(f"unknown source_models {model.source_models!r}; expected one of {SOURCE_MODELS}")
-    if model.source_models == "estimated":
-        raise ValueError("source_models='estimated' is not available in this version; use 'known'")
+    _validate_source_models(model)
     if not 0.0 <= float(model.gamma) <= 1.0:
         raise ValueError(f"gamma must be in [0, 1], got {model.gamma}")
     policy_kwargs = model.policy_kwargs or {}

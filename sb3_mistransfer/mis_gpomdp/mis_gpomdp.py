@@ -2,6 +2,7 @@
 
 import os
 import warnings
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -16,6 +17,7 @@ from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.seeding import RunSeeds
+from sb3_mistransfer.common.tasks import describe_task
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.config import OPTIMIZERS, normalize_estimator, validate_hyperparameters
@@ -30,7 +32,9 @@ from sb3_mistransfer.mis_gpomdp.policies import LinearPolicy
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
 from sb3_mistransfer.mis_gpomdp.target import TargetTask, describe_target
 from sb3_mistransfer.models import CancellingModelEstimator, ModelEstimator, make_model_estimator, make_task_model
-from sb3_mistransfer.models.base import TransitionModel
+from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter, TransitionModel
+from sb3_mistransfer.models.ideal import ideal_unavailable_message
+from sb3_mistransfer.models.source_models import fit_source_models, source_model_settings, task_transitions_of
 
 SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
 
@@ -49,11 +53,14 @@ class MISGPOMDP(OnPolicyAlgorithm):
     Every iteration collects whole episodes in the target task with the current policy (an adaptive number
     ``n_0`` from the effective sample size, or a fixed batch), adds them to a buffer holding the source datasets and
     all past target batches, and takes one gradient-ascent step with the chosen estimator. Importance weights use
-    the exact transition densities of every task (``model_estimator="ideal"`` for the target).
+    the transition densities of every task: exact ones (``model_estimator="ideal"``, ``source_models="known"``) or
+    estimated from data (paper Section 4: ``model_estimator="discrete" | "gp" | "rkhs"``,
+    ``source_models="estimated"``), so envs without a known density work too.
 
     :param policy: the policy model (``"LinearPolicy"``); the env may also be given first: ``MISGPOMDP(env, ...)``
     :param env: the target environment (a gymnasium env, its id, or a VecEnv); it must expose ``transition_model``
-        for ``model_estimator="ideal"`` and should expose ``reward_fn`` and ``task`` (the ``mistransfer/*`` envs do)
+        for ``model_estimator="ideal"`` and should expose ``reward_fn`` (the ``mistransfer/*`` envs do). Its task is
+        identified by its env id and ``gym.make`` kwargs (then its ``task`` attribute, where it has one)
     :param sources: source trajectories: a :class:`TrajectoryDataset` or the path of one saved with ``save``
     :param estimator: "IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV" (transfer), "GPOMDP" or "REINFORCE" (no transfer,
         last batch only); case-insensitive
@@ -64,9 +71,14 @@ class MISGPOMDP(OnPolicyAlgorithm):
     :param n_min: minimum number of episodes per iteration (adaptive mode)
     :param ess_min: target effective sample size (adaptive mode)
     :param batch_episodes: episodes per iteration when not adaptive
-    :param model_estimator: target-model estimator: "ideal" (the env's exact model) or a ``ModelEstimator``
-    :param model_estimator_kwargs: keyword arguments of a named model estimator
-    :param source_models: "known": every source task's exact model from its env id and task parameters
+    :param model_estimator: target-model estimator: "ideal" (the env's exact model), "discrete" (posterior over
+        candidate models, the one minimising the MSE bound of Theorem 4.1), "gp" (Gaussian-process plug-in), "rkhs"
+        (MSE-aware, Proposition 4.2) or a ``ModelEstimator`` instance; the fitted one is ``target_model_estimator``
+    :param model_estimator_kwargs: keyword arguments of a named model estimator (e.g. ``{"candidates": [...]}``)
+    :param source_models: "known": every source task's exact model from its env id and task parameters;
+        "estimated": one GP model per source task fitted from its own data before learning (Remark 4.1)
+    :param source_model_kwargs: GP settings of the estimated source models (``GPSettings`` fields;
+        ``max_gp_samples`` defaults to 1000), only with ``source_models="estimated"``
     :param cv_fit: "crossfit" (coefficients fitted on other folds, unbiased) or "insample" (the authors' choice)
     :param cv_folds: folds of the cross-fit (capped by the smallest component)
     :param cv_groups: mixture control variates per "task" (source tasks, past target batches, current batch),
@@ -102,6 +114,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         model_estimator: str | ModelEstimator = "ideal",
         model_estimator_kwargs: dict[str, Any] | None = None,
         source_models: str = "known",
+        source_model_kwargs: dict[str, Any] | None = None,
         cv_fit: str = "crossfit",
         cv_folds: int = 5,
         cv_groups: str = "task",
@@ -154,6 +167,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.model_estimator = model_estimator
         self.model_estimator_kwargs = model_estimator_kwargs
         self.source_models = source_models
+        self.source_model_kwargs = source_model_kwargs
         self.cv_fit = cv_fit
         self.cv_folds = cv_folds
         self.cv_groups = cv_groups
@@ -190,6 +204,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.last_ess = float("nan")
         self.trajectory_buffer: TrajectoryBuffer | None = None
         self.target_model_estimator: ModelEstimator | None = None
+        self._estimated_source_models: dict[str, TransitionModel] = {}
         if self.env is not None:
             self._build_buffer(self._source_datasets())
 
@@ -223,22 +238,65 @@ class MISGPOMDP(OnPolicyAlgorithm):
             warnings.warn(f"estimator {self.estimator} uses only the last target batch: the sources are ignored", stacklevel=3)
         return [sources] if sources is not None and self.is_transfer else []
 
-    def _target_model_estimator(self, target: TargetTask, datasets: list[TrajectoryDataset]) -> ModelEstimator | None:
+    def _model_context(
+        self,
+        target: TargetTask,
+        gamma: float,
+        stream: str = "model_estimator",
+        source_tasks: SourceTasksGetter | None = None,
+    ) -> ModelContext:
+        """What the model estimators may know about the target (with their own random stream)."""
+
+        def current_policy() -> tuple[Any, np.ndarray]:
+            return self.policy.density_family(), self.policy.get_params()
+
+        return ModelContext(
+            env_id=target.env_id,
+            task=target.task,
+            observation_space=self.observation_space,  # type: ignore[arg-type]
+            action_space=self.action_space,  # type: ignore[arg-type]
+            horizon=target.horizon,
+            gamma=gamma,
+            rng=self._seeds.generator(stream),
+            target_model=target.model,
+            stochastic_coordinates=target.stochastic_coordinates,
+            transition_noise=target.transition_noise,
+            is_terminal=target.is_terminal,
+            policy=current_policy,
+            source_tasks=source_tasks,
+        )
+
+    def _target_model_estimator(
+        self, target: TargetTask, datasets: list[TrajectoryDataset], gamma: float, source_tasks: SourceTasksGetter
+    ) -> ModelEstimator | None:
         """The target-model estimator of a transfer estimator (None for the on-policy ones, which need no densities)."""
         if not self.is_transfer:
             return None
         estimator: ModelEstimator
-        if (
-            self.model_estimator == "ideal"
-            and target.model is None
-            and all(c.task_key == target.key for d in datasets for c in d.components)
-        ):
+        other_tasks = sorted(
+            {describe_task(c.env_id, c.task) for d in datasets for c in d.components if c.task_key != target.key}
+        )
+        if self.model_estimator == "ideal" and target.model is None:
+            if other_tasks:
+                raise ValueError(ideal_unavailable_message(target.env_id, target.task, other_tasks))
             # Sample reuse only: every component shares the target dynamics, so the model cancels exactly.
             estimator = CancellingModelEstimator()
         else:
             estimator = make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
-        estimator.setup(target.model, target.env_id, target.task, self.observation_space, self.action_space)  # type: ignore[arg-type]
+        estimator.setup(self._model_context(target, gamma, source_tasks=source_tasks))
         return estimator
+
+    def _fit_estimated_sources(
+        self, target: TargetTask, datasets: list[TrajectoryDataset], gamma: float
+    ) -> dict[str, TransitionModel]:
+        """``source_models="estimated"``: one model per source task of the datasets, fitted on its data (Remark 4.1)."""
+        if self.source_models != "estimated" or not self.is_transfer:
+            return {}
+        transitions = task_transitions_of(datasets, target.key)
+        if not transitions:
+            return {}
+        settings = source_model_settings(self.source_model_kwargs)
+        return dict(fit_source_models(transitions, settings, self._model_context(target, gamma, "source_models")))
 
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
         """(Re)build the buffer and the target-model estimator for the current env and add ``datasets``."""
@@ -247,8 +305,25 @@ class MISGPOMDP(OnPolicyAlgorithm):
             raise ValueError("VecNormalize changes observations over time, which breaks trajectory reuse; use raw envs")
         target = describe_target(self.env, self.horizon)
         gamma = float(target.gamma) if self._gamma_from_env and target.gamma is not None else float(self.gamma)
-        estimator = self._target_model_estimator(target, datasets)
-        buffer = self._new_buffer(target, estimator, gamma)
+        source_models = self._fit_estimated_sources(target, datasets, gamma)
+        resolved: dict[str, TransitionModel] = {}
+
+        def resolve(component: Component) -> TransitionModel:
+            if component.task_key not in resolved:
+                resolved[component.task_key] = self._resolve_model(target, source_models, component)
+            return resolved[component.task_key]
+
+        source_components: dict[str, Component] = {}  # the first component of every source task, in data order
+        for dataset in datasets:
+            for comp in dataset.components:
+                if comp.task_key != target.key:
+                    source_components.setdefault(comp.task_key, comp)
+
+        def source_tasks() -> dict[str, tuple[str, dict[str, Any], TransitionModel]]:
+            return {key: (c.env_id, dict(c.task), resolve(c)) for key, c in source_components.items()}
+
+        estimator = self._target_model_estimator(target, datasets, gamma, source_tasks)
+        buffer = self._new_buffer(target, estimator, gamma, resolve)
         for dataset in datasets:
             other_envs = sorted({c.env_id for c in dataset.components} - {target.env_id})
             if other_envs:
@@ -259,15 +334,22 @@ class MISGPOMDP(OnPolicyAlgorithm):
                     stacklevel=3,
                 )
             buffer.add_dataset(dataset)
-        if datasets and estimator is not None and not estimator.fixed and estimator.update(buffer):
+        if estimator is not None and not estimator.fixed and estimator.update(buffer):
             buffer.set_target_model(estimator)
         # Commit only now: a refused dataset (load_dataset, set_env) leaves the model's data as it was.
         self.gamma = gamma
         self._target = target
+        self._estimated_source_models = source_models
         self.target_model_estimator = estimator
         self.trajectory_buffer = buffer
 
-    def _new_buffer(self, target: TargetTask, estimator: ModelEstimator | None, gamma: float) -> TrajectoryBuffer:
+    def _new_buffer(
+        self,
+        target: TargetTask,
+        estimator: ModelEstimator | None,
+        gamma: float,
+        resolver: Callable[[Component], TransitionModel],
+    ) -> TrajectoryBuffer:
         """An empty buffer for ``target``; without a model estimator it keeps no mixture cache."""
         return TrajectoryBuffer(
             horizon=target.horizon,
@@ -276,13 +358,33 @@ class MISGPOMDP(OnPolicyAlgorithm):
             gamma=gamma,
             target_key=target.key,
             target_model=estimator,
-            model_resolver=self._resolve_model,
+            model_resolver=resolver,
             target_reward_fn=target.reward_fn,
             cv_groups=self.cv_groups,  # type: ignore[arg-type]
         )
 
-    def _resolve_model(self, component: Component) -> TransitionModel:
-        return make_task_model(component.env_id, component.task)
+    def _resolve_model(
+        self, target: TargetTask, estimated: dict[str, TransitionModel], component: Component
+    ) -> TransitionModel:
+        """
+        The density of a source task: exact (``source_models="known"``) or fitted from its data ("estimated").
+
+        :param target: the target task (for messages)
+        :param estimated: the estimated source models by task key
+        :param component: a component of the source task
+        """
+        if self.source_models == "estimated":
+            return estimated[component.task_key]
+        try:
+            return make_task_model(component.env_id, component.task)
+        except ValueError as error:
+            raise ValueError(
+                f"{error}. The source task {describe_task(component.env_id, component.task)} differs from the target "
+                f"task {describe_task(target.env_id, target.task)}, so its trajectories need its transition density: "
+                "use source_models='estimated' to fit one model per source task from its own data (and "
+                "model_estimator='gp', 'rkhs' or 'discrete' if the target has no density either), or leave out these "
+                "sources"
+            ) from error
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """
@@ -498,6 +600,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
                 self.logger.record(f"train/theta_{k}", float(value))
         if self.policy.learn_log_std:
             self.logger.record("train/std", float(np.exp(self.policy.get_log_std()).mean()))
+        if self.target_model_estimator is not None:
+            for name, value in self.target_model_estimator.diagnostics().items():
+                self.logger.record(f"train/model_{name}", value)
 
     def default_total_timesteps(self) -> int:
         """:return: the budget of ``learn()`` without arguments: 100 iterations of the minimum batch size."""
@@ -574,6 +679,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "_seeds",
             "_target",
             "_mid_episode",
+            "_estimated_source_models",
         ]
 
 

@@ -1,6 +1,8 @@
 """Interfaces of transition models and target-model estimators."""
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -8,6 +10,7 @@ from gymnasium import spaces
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
+    from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
 
 
 @runtime_checkable
@@ -17,41 +20,97 @@ class TransitionModel(Protocol):
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray: ...
 
 
+@runtime_checkable
+class SamplingModel(TransitionModel, Protocol):
+    """A transition model that can also draw next states (needed to simulate trajectories)."""
+
+    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
+
+
+#: ``() -> (density family, flat mean parameters)`` of the learner's current policy
+PolicyGetter = Callable[[], tuple["LinearGaussianFamily", np.ndarray]]
+#: ``is_terminal(next_obs) -> (N,) bool`` of an env family
+TerminalFn = Callable[[np.ndarray], np.ndarray]
+#: ``() -> {task key: (env id, task, transition model)}`` of the source tasks in the learner's data
+SourceTasksGetter = Callable[[], dict[str, tuple[str, dict[str, Any], TransitionModel]]]
+
+
+@dataclass(frozen=True)
+class ModelContext:
+    """
+    What a model estimator may know about its learner's target task (given once, to :meth:`ModelEstimator.setup`).
+
+    :param env_id: target env id
+    :param task: target task parameters (env id + ``gym.make`` kwargs identity)
+    :param observation_space: flat Box observation space
+    :param action_space: Box action space (the dynamics see actions clipped to it)
+    :param horizon: episode horizon T
+    :param gamma: discount factor
+    :param rng: the estimator's own random stream (simulations, sub-sampling); never shared with another consumer
+    :param target_model: the target env's exact model when it has one -- for the ``"ideal"`` estimator only:
+        estimators of an unknown model must never fit on it
+    :param stochastic_coordinates: observation indices that carry the transition noise, as the env declares them
+        (``None``: all); the other coordinates are a deterministic function, identical in every task, of the state
+        and the stochastic coordinates, so they cancel in every density ratio and models give the density of the
+        stochastic coordinates only (as the exact models of such envs do)
+    :param transition_noise: the env family's noise form for estimated models (``None``: additive Gaussian)
+    :param is_terminal: the env's vectorised termination test, used to end simulated episodes (``None``: they run
+        for the whole horizon)
+    :param policy: returns the learner's current policy (density family and parameters)
+    :param source_tasks: returns the source tasks of the data the learner starts with and their (exact or
+        estimated) models, in order of appearance; resolved on demand (e.g. discrete candidates ``"sources"``)
+    """
+
+    env_id: str
+    task: Mapping[str, Any]
+    observation_space: spaces.Box
+    action_space: spaces.Box
+    horizon: int
+    gamma: float
+    rng: np.random.Generator
+    target_model: TransitionModel | None = None
+    stochastic_coordinates: tuple[int, ...] | None = None
+    transition_noise: str | None = None
+    is_terminal: TerminalFn | None = None
+    policy: PolicyGetter | None = None
+    source_tasks: SourceTasksGetter | None = None
+
+    @property
+    def obs_dim(self) -> int:
+        return int(np.prod(self.observation_space.shape))
+
+    @property
+    def action_dim(self) -> int:
+        return int(np.prod(self.action_space.shape))
+
+
 class ModelEstimator(ABC):
     """
     Supplies the target task's transition log-density used in the importance weights.
 
-    ``update`` runs after every new target batch; when it returns True the buffer recomputes the target-task
-    model columns of its cache (and only those). ``fixed = True`` declares the model never changes.
+    Life cycle: ``setup(context)`` once when the learner knows its target; ``log_prob`` must work from then on
+    (before any target data it is the estimator's prior guess); ``update(buffer)`` after the sources are added and
+    after every new target batch. When ``update`` returns True the buffer recomputes the target-task model column
+    of its cache (and only that). ``fixed = True`` declares the model never changes (``update`` is not called).
     """
 
     fixed: bool = False
 
-    def setup(
-        self,
-        target_model: TransitionModel | None,
-        env_id: str,
-        task: dict[str, Any],
-        observation_space: spaces.Box,
-        action_space: spaces.Box,
-    ) -> None:
+    def setup(self, context: ModelContext) -> None:
         """
         Called once when the learner knows its target.
 
-        :param target_model: the target env's exact model, when it has one (estimators must not use it to fit)
-        :param env_id: target env id
-        :param task: target task parameters
-        :param observation_space: observation space
-        :param action_space: action space
+        :param context: the target task, spaces, random stream and what the env declares about its dynamics
         """
-        self.observation_space = observation_space
-        self.action_space = action_space
+        self.context = context
+        self.observation_space = context.observation_space
+        self.action_space = context.action_space
 
     def update(self, buffer: "TrajectoryBuffer") -> bool:
         """
         Refit on the buffer's data.
 
-        :param buffer: all trajectories (sources and target batches)
+        :param buffer: all trajectories (sources and target batches); rows of task 0 are the target's
         :return: whether the model changed
         """
         return False
@@ -59,3 +118,11 @@ class ModelEstimator(ABC):
     @abstractmethod
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """Log-density of ``next_obs`` under the current estimate of the target model, ``(N,)``."""
+
+    def diagnostics(self) -> dict[str, float]:
+        """:return: scalars logged every iteration as ``train/model_<name>`` (e.g. the chosen candidate)."""
+        return {}
+
+    def config(self) -> dict[str, Any]:
+        """:return: the estimator's constructor arguments (JSON-able where possible), for messages and checks."""
+        return {}

@@ -1,11 +1,12 @@
 """The "ideal" model estimator: the target environment's own exact transition model."""
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
-from sb3_mistransfer.models.base import ModelEstimator, TransitionModel
+from sb3_mistransfer.common.tasks import describe_task
+from sb3_mistransfer.models.base import ModelContext, ModelEstimator
 
 
 class IdealModelEstimator(ModelEstimator):
@@ -13,21 +14,11 @@ class IdealModelEstimator(ModelEstimator):
 
     fixed = True
 
-    def setup(
-        self,
-        target_model: TransitionModel | None,
-        env_id: str,
-        task: dict[str, Any],
-        observation_space: spaces.Box,
-        action_space: spaces.Box,
-    ) -> None:
-        super().setup(target_model, env_id, task, observation_space, action_space)
-        if target_model is None:
-            raise ValueError(
-                f"model_estimator='ideal' needs the target env ({env_id}) to expose an exact `transition_model` "
-                "(env.unwrapped.transition_model with log_prob(obs, actions, next_obs))"
-            )
-        self.model = target_model
+    def setup(self, context: ModelContext) -> None:
+        super().setup(context)
+        if context.target_model is None:
+            raise ValueError(ideal_unavailable_message(context.env_id, context.task))
+        self.model = context.target_model
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         return np.asarray(self.model.log_prob(obs, actions, next_obs), dtype=np.float64)
@@ -43,3 +34,21 @@ class CancellingModelEstimator(ModelEstimator):
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         return np.zeros(np.asarray(obs).shape[0])
+
+
+def ideal_unavailable_message(env_id: str, task: Mapping[str, Any], other_tasks: list[str] | None = None) -> str:
+    """
+    :param env_id: target env id
+    :param task: target task
+    :param other_tasks: descriptions of the source tasks that need the target density
+    :return: the error of ``model_estimator='ideal'`` on a target without an exact density, naming the options
+    """
+    needed = f" to weight the trajectories of {', '.join(other_tasks)}" if other_tasks else ""
+    return (
+        f"model_estimator='ideal' needs the exact transition density of the target task {describe_task(env_id, task)}"
+        f"{needed}, but the env exposes none (env.unwrapped.transition_model with log_prob(obs, actions, next_obs)). "
+        "Estimate it from the target data instead: model_estimator='gp' (Gaussian-process plug-in), 'rkhs' "
+        "(MSE-aware, paper Prop. 4.2) or 'discrete' with model_estimator_kwargs={'candidates': [...]}; add "
+        "source_models='estimated' when the source tasks have no exact density either. Sources of the target task "
+        "itself need no model (sample reuse)."
+    )

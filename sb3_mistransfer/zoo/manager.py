@@ -48,7 +48,7 @@ from sb3_mistransfer.dataset import TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.mis_gpomdp import normalize_estimator
-from sb3_mistransfer.zoo.sources import SourcesSpecError, load_sources, parse_sources
+from sb3_mistransfer.zoo.sources import SourcesSpecError, load_sources, parse_kwargs_string, parse_sources
 
 #: rl_zoo3 algorithm names registered by :func:`register`
 ALGO_NAMES = ("mis_gpomdp", "gpomdp")
@@ -58,6 +58,8 @@ NO_TRANSFER_ESTIMATORS = ("GPOMDP", "REINFORCE")
 DATASET_FILE = "trajectories.npz"
 #: prefix of command-line overrides of nested ``sources`` keys (``-params sources.n_tasks:2``)
 SOURCES_OVERRIDE_PREFIX = "sources."
+#: keyword-argument hyperparameters of the model estimators (mappings, or ``"dict(...)"`` strings)
+MODEL_KWARGS_KEYS = ("model_estimator_kwargs", "source_model_kwargs")
 #: folder holding ``mis_gpomdp.yml`` and ``gpomdp.yml`` in a source checkout
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "zoo_configs"
 
@@ -156,6 +158,12 @@ class MisTransferExperimentManager(ExperimentManager):
         policy_kwargs = hyperparams.get("policy_kwargs")
         if policy_kwargs is not None and not isinstance(policy_kwargs, dict):
             raise ValueError(f"policy_kwargs: expected a mapping or a 'dict(...)' string, got {policy_kwargs!r}")
+        for key in MODEL_KWARGS_KEYS:  # a mapping in the YAML, or a "dict(...)" string (e.g. from -params)
+            value = hyperparams.get(key)
+            if isinstance(value, str):
+                hyperparams[key] = parse_kwargs_string(value, key)
+            elif value is not None and not isinstance(value, dict):
+                raise ValueError(f"{key}: expected a mapping or a 'dict(...)' string, got {value!r}")
         raw_sources = hyperparams.pop("sources", None)
         if self.algo == "gpomdp":
             estimator = normalize_estimator(hyperparams.get("estimator", "GPOMDP"))

@@ -83,14 +83,27 @@ def test_support() -> None:
     k = _roll_scale(model, action)
     x_next = np.array([x + 0.1, x, x - 1e-9, x - 4.0 * k, x - 4.0 * k * (1.0 + 1e-6), -50.0])
     logp = model.log_prob(np.full((6, 1), x), np.full((6, 1), action), x_next[:, None])
-    assert logp[0] == -np.inf and logp[1] == -np.inf and logp[4] == -np.inf and logp[5] == -np.inf
-    assert np.all(np.isfinite(logp[[2, 3]]))
+    assert logp[0] == -np.inf and logp[4] == -np.inf and logp[5] == -np.inf
+    # x' == x is a roll that rounded to 0 (x - x' is known to a few ulps of x): inside the support
+    assert np.all(np.isfinite(logp[[1, 2, 3]]))
     # actions are clipped like the env does: above 5 is the strongest putt, below 1e-5 the weakest
     s = np.full((2, 1), x)
     s2 = np.array([[x - 2.0 * _roll_scale(model, MAX_ACTION)], [x - 2.0 * _roll_scale(model, MIN_ACTION)]])
     clipped = model.log_prob(s, np.array([[MAX_ACTION], [MIN_ACTION]]), s2)
     np.testing.assert_array_equal(model.log_prob(s, np.array([[7.0], [-3.0]]), s2), clipped)
     assert np.all(np.isfinite(clipped))
+
+
+def test_own_samples_have_positive_density() -> None:
+    # Tiny putts (actions clipped to 1e-5) roll ~1e-11 m: x - x' is then known to a few ulps of x only, and the
+    # support test must not turn round-off into zero density (11 of these 2e5 draws had log_prob -inf before).
+    model = envs.MinigolfModel()
+    rng = np.random.default_rng(0)
+    n = 200_000
+    x = rng.uniform(0.0, 20.0, (n, 1))
+    actions = np.where(rng.random((n, 1)) < 0.5, -1.0, rng.uniform(0.0, 5.0, (n, 1)))
+    logp = model.log_prob(x, actions, model.sample(x, actions, rng))
+    assert np.all(np.isfinite(logp))
 
 
 def test_step_histogram_matches_log_prob() -> None:

@@ -1,0 +1,1 @@
+"""Runnable examples (``python -m sb3_mistransfer.examples.<name>``)."""

@@ -1,0 +1,88 @@
+"""
+``source_models="estimated"`` (paper Remark 4.1 and Appendix B): one GP model per source task, fitted in batch
+from that task's own transitions before learning and plugged in as the source densities.
+
+The source data never grow, so each model is fitted once (when its task first appears in the learner's data);
+the training set is a uniform random subset of the task's transitions (every policy of the task is represented,
+unlike the target's most recent window).
+"""
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from sb3_mistransfer.dataset import TrajectoryDataset
+from sb3_mistransfer.models.base import ModelContext
+from sb3_mistransfer.models.gp import GPSettings, GPTransitionModel, fit_gp_model, fit_kernel, random_subset
+
+#: default training-set size of a source model (fitted once, so larger than the target's default)
+DEFAULT_SOURCE_SAMPLES = 1000
+
+
+def source_model_settings(kwargs: Mapping[str, Any] | None) -> GPSettings:
+    """
+    Validate ``source_model_kwargs`` (the :class:`GPSettings` fields; ``max_gp_samples`` defaults to 1000).
+
+    :param kwargs: the user's keyword arguments
+    :return: the settings
+    """
+    values = dict(kwargs or {})
+    values.setdefault("max_gp_samples", DEFAULT_SOURCE_SAMPLES)
+    try:
+        return GPSettings(**values)
+    except TypeError as error:
+        allowed = sorted(GPSettings.__dataclass_fields__)
+        raise ValueError(f"source_model_kwargs: {error}; allowed keys: {allowed}") from error
+
+
+def task_transitions_of(
+    datasets: Sequence[TrajectoryDataset], exclude_key: str
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """
+    Every valid transition of every task other than ``exclude_key`` in the datasets, grouped by task key.
+
+    :param datasets: the learner's datasets
+    :param exclude_key: the target task's key
+    :return: ``{task key: (obs, actions, next_obs)}`` in data order
+    """
+    pieces: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    for dataset in datasets:
+        mask = dataset.mask
+        for j, comp in enumerate(dataset.components):
+            key = comp.task_key
+            if key == exclude_key:
+                continue
+            rows = dataset.rows(j)
+            valid = mask[rows]
+            pieces.setdefault(key, []).append(
+                (dataset.observations[rows][valid], dataset.actions[rows][valid], dataset.next_observations[rows][valid])
+            )
+    return {
+        key: tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[misc]
+        for key, parts in pieces.items()
+    }
+
+
+def fit_source_models(
+    transitions: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]], settings: GPSettings, context: ModelContext
+) -> dict[str, GPTransitionModel]:
+    """
+    Fit one GP model per source task.
+
+    :param transitions: ``{task key: (obs, actions, next_obs)}``
+    :param settings: GP settings of the source models
+    :param context: the target context (spaces, declared structure, random stream)
+    :return: ``{task key: model}``
+    """
+    likelihood = settings.make_likelihood(context)
+    models = {}
+    for key, (obs, actions, next_obs) in transitions.items():
+        pick = random_subset(obs.shape[0], int(settings.max_gp_samples), context.rng)
+        data = (obs[pick], actions[pick], next_obs[pick])
+        kernel = fit_kernel(*data, likelihood, settings, context) if settings.fit_hyperparameters else None
+        models[key] = fit_gp_model(*data, likelihood, settings, context, kernel)
+    return models
+
+
+__all__ = ["DEFAULT_SOURCE_SAMPLES", "fit_source_models", "source_model_settings", "task_transitions_of"]

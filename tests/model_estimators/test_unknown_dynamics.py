@@ -1,0 +1,359 @@
+"""
+MISGPOMDP with estimated models end to end: every estimator with every model estimator, convergence to the
+ideal-model estimates, an env whose density is hidden, envs without any density, save/load, bad input.
+"""
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs  # noqa: F401  (registers the mistransfer/* ids)
+from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
+from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
+from sb3_mistransfer.experiments.unknown_dynamics import LQG_CANDIDATES
+from sb3_mistransfer.models import GPTransitionModel, RKHSModelEstimator
+from sb3_mistransfer.models.ideal import CancellingModelEstimator
+
+LQG, CARTPOLE = "mistransfer/LQG1D-v0", "mistransfer/ContinuousCartPole-v0"
+GP_LQG = {"rho": 3.0, "lengthscales": [5.0, 5.0]}  # the LQG state change is of order 3 over states of order 10
+MODEL_ESTIMATORS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "discrete": ("discrete", {"candidates": LQG_CANDIDATES}, "known"),
+    "gp": ("gp", GP_LQG, "known"),
+    "rkhs": ("rkhs", GP_LQG, "known"),
+    "gp-estimated-sources": ("gp", GP_LQG, "estimated"),
+}
+
+
+class HiddenDensity(gym.Wrapper):
+    """An env whose exact transition model is not exposed (as for any env without a known density)."""
+
+    transition_model = None
+
+
+@pytest.fixture(scope="module")
+def lqg_sources() -> TrajectoryDataset:
+    return collect_dataset(LQG, [{"A": 0.9, "B": 1.1}, {"A": 1.1, "B": 0.9}], [[-0.2], [-0.4]], episodes_per_pair=10, seed=0)
+
+
+@pytest.fixture(scope="module")
+def lqg_history(lqg_sources: TrajectoryDataset) -> TrajectoryDataset:
+    """Sources and 16 target batches of 5 episodes at theta = -0.3 (an ideal-model run that does not move)."""
+    model = MISGPOMDP(
+        LQG,
+        sources=lqg_sources,
+        estimator="PD-MIS",
+        policy_kwargs={"theta_init": [-0.3]},
+        learning_rate=0.0,
+        adaptive_batch=False,
+        batch_episodes=5,
+        seed=0,
+    )
+    model.learn(16 * 5 * 20)
+    return model.dataset()
+
+
+@pytest.mark.parametrize("estimator", TRANSFER_ESTIMATORS)
+@pytest.mark.parametrize("variant", list(MODEL_ESTIMATORS))
+def test_every_estimator_runs_with_every_model_estimator(estimator: str, variant: str, lqg_sources: TrajectoryDataset) -> None:
+    name, kwargs, source_models = MODEL_ESTIMATORS[variant]
+    model = MISGPOMDP(
+        LQG,
+        sources=lqg_sources,
+        estimator=estimator,
+        model_estimator=name,
+        model_estimator_kwargs={**kwargs, "n_sim": 5} if name != "gp" else kwargs,
+        source_models=source_models,
+        n_min=3,
+        ess_min=6,
+        cv_folds=2,
+        policy_kwargs={"theta_init": [-0.2]},
+        seed=1,
+    )
+    model.learn(120)
+    assert model._n_updates >= 1
+    assert np.all(np.isfinite(model.estimate_gradient())) and np.isfinite(model.effective_sample_size())
+    assert np.isfinite(model.get_policy_params()).all()
+
+
+def _relative_errors(history: TrajectoryDataset, n_sources: int, batches: int, variant: tuple) -> tuple[float, float]:
+    """Relative L1 errors of the per-decision weights and of the PD-MIS gradient against the ideal model's."""
+    data = history.select_components(list(range(n_sources + batches)))
+    theta = np.array([-0.35])
+    ideal = MISGPOMDP(LQG, sources=data, estimator="PD-MIS", seed=0)
+    name, kwargs, source_models = variant
+    source_kwargs = GP_LQG if source_models == "estimated" else None
+    estimated = MISGPOMDP(
+        LQG,
+        sources=data,
+        estimator="PD-MIS",
+        model_estimator=name,
+        model_estimator_kwargs=kwargs,
+        source_models=source_models,
+        source_model_kwargs=source_kwargs,
+        seed=0,
+    )
+    family = ideal.policy.density_family()
+    w_ideal = np.exp(ideal.trajectory_buffer.log_mis_weights(family, theta))
+    w_est = np.exp(estimated.trajectory_buffer.log_mis_weights(family, theta))
+    ideal.set_policy_params(theta)
+    estimated.set_policy_params(theta)
+    g_ideal, g_est = ideal.estimate_gradient(), estimated.estimate_gradient()
+    return float(np.abs(w_est - w_ideal).sum() / w_ideal.sum()), float(np.abs(g_est - g_ideal).sum() / np.abs(g_ideal).sum())
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [
+        ("discrete", {"candidates": LQG_CANDIDATES}, "known"),
+        ("gp", {**GP_LQG, "max_gp_samples": 2000}, "known"),
+        ("rkhs", {**GP_LQG, "max_gp_samples": 2000, "n_sim": 50, "max_points": 1000}, "known"),
+        ("gp", {**GP_LQG, "max_gp_samples": 2000}, "estimated"),
+    ],
+    ids=["discrete", "gp", "rkhs", "gp-estimated-sources"],
+)
+def test_estimates_approach_the_ideal_ones_as_target_data_grow(
+    variant: tuple, lqg_sources: TrajectoryDataset, lqg_history: TrajectoryDataset
+) -> None:
+    # max_gp_samples above the data size: with the paper's cap of the most recent transitions the GP stops covering
+    # the states of older trajectories, and its error there stops shrinking (docs/model_estimators.md).
+    errors = [_relative_errors(lqg_history, lqg_sources.n_components, k, variant) for k in (1, 4, 16)]
+    weight_errors, gradient_errors = zip(*errors, strict=True)
+    if variant[0] == "discrete":  # the posterior is on the true candidate after one batch: exactly the ideal weights
+        np.testing.assert_allclose(weight_errors, 0.0, atol=1e-12)
+        return
+    # Measured: weights 0.32 -> 0.13 -> 0.03 (all three), gradients 0.18-0.20 -> 0.03-0.09.
+    assert weight_errors[0] > weight_errors[1] > weight_errors[2] and weight_errors[2] < 0.06
+    assert gradient_errors[2] < 0.6 * gradient_errors[0]
+
+
+def test_an_env_with_a_hidden_density_gives_results_close_to_the_ideal_ones(
+    lqg_sources: TrajectoryDataset, lqg_history: TrajectoryDataset
+) -> None:
+    hidden = HiddenDensity(gym.make(LQG))
+    with pytest.raises(ValueError, match=r"model_estimator='ideal' needs the exact transition density.*'gp'.*'rkhs'"):
+        MISGPOMDP(hidden, sources=lqg_sources)
+    data = lqg_history.select_components(list(range(lqg_sources.n_components + 8)))  # sources and 8 target batches
+    model = MISGPOMDP(
+        hidden,
+        sources=data,  # the target batches are recognised as the hidden env's own task
+        estimator="PD-MIS",
+        model_estimator="gp",
+        model_estimator_kwargs={**GP_LQG, "max_gp_samples": 1000},
+        seed=0,
+    )
+    assert model._target.model is None and model._target.key == MISGPOMDP(LQG)._target.key
+    assert model.trajectory_buffer.task_of_rows().tolist().count(0) == 40
+    ideal = MISGPOMDP(LQG, sources=data, estimator="PD-MIS", seed=0)
+    for learner in (model, ideal):
+        learner.set_policy_params(np.array([-0.35]))
+    g_hidden, g_ideal = model.estimate_gradient(), ideal.estimate_gradient()
+    assert abs(g_hidden[0] - g_ideal[0]) < 0.1 * abs(g_ideal[0])  # measured: 3 %
+    model.learn(200)  # and it learns on the hidden-density env
+    assert np.isfinite(model.get_policy_params()).all()
+
+
+# -- envs without any density: task identity and sample reuse ---------------------------------------------------------
+
+
+def test_sources_of_another_task_without_a_density_are_refused_naming_both_tasks() -> None:
+    sources = collect_dataset("Pendulum-v1", [{"g": 10.0}], [[0.0, -1.0, -0.5]], episodes_per_pair=1, seed=0)
+    target = gym.make("Pendulum-v1", g=2.0)
+    with pytest.raises(ValueError, match=r"Pendulum-v1 \{'g': 2.0\}.*Pendulum-v1 \{'g': 10.0\}.*model_estimator='gp'"):
+        MISGPOMDP(target, sources=sources)
+    with pytest.raises(
+        ValueError,
+        match=r"source task Pendulum-v1 \{'g': 10.0\} differs from the target task "
+        r"Pendulum-v1 \{'g': 2.0\}.*source_models='estimated'",
+    ):
+        MISGPOMDP(target, sources=sources, model_estimator="gp")
+
+
+def test_same_task_sources_are_sample_reuse() -> None:
+    sources = collect_dataset("Pendulum-v1", [{"g": 2.0}], [[0.0, -1.0, -0.5]], episodes_per_pair=3, seed=0)
+    model = MISGPOMDP(gym.make("Pendulum-v1", g=2.0), sources=sources, estimator="PD-MIS", n_min=2, seed=0)
+    assert isinstance(model.target_model_estimator, CancellingModelEstimator)
+    assert model.trajectory_buffer.task_of_rows().max() == 0  # the sources are the target's own task
+    model.learn(400)
+    assert np.isfinite(model.get_policy_params()).all()
+
+
+def test_transfer_on_a_noisy_pendulum_runs_end_to_end() -> None:
+    from sb3_mistransfer.examples.noisy_pendulum import ENV_ID, SOURCE_GAINS
+
+    sources = collect_dataset(ENV_ID, [{"g": 8.0}, {"g": 12.0}], SOURCE_GAINS[:2], episodes_per_pair=2, seed=0)
+    model = MISGPOMDP(
+        gym.make(ENV_ID),
+        sources=sources,
+        estimator="PD-MIS",
+        model_estimator="gp",
+        source_models="estimated",
+        source_model_kwargs={"max_gp_samples": 300},
+        optimizer="adam",
+        learning_rate=0.05,
+        n_min=3,
+        ess_min=6,
+        seed=0,
+    )
+    source_models = [t.model for t in model.trajectory_buffer.tasks[1:]]
+    assert len(source_models) == 2 and all(isinstance(m, GPTransitionModel) for m in source_models)
+    # Only the angular velocity is modelled (the angle follows from it); its noise is fitted, never read.
+    assert all(m.likelihood.coordinates.tolist() == [2] for m in source_models)
+    np.testing.assert_allclose([m.noise_std[0] for m in source_models], 0.05, rtol=0.2)
+    model.learn(1200)
+    assert model._n_updates >= 2 and np.isfinite(model.get_policy_params()).all()
+
+
+# -- save / load, zoo-style configuration, seeding -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", ["discrete", "gp", "rkhs"])
+def test_save_load_keeps_the_configuration_and_refits_from_the_dataset(
+    variant: str, lqg_sources: TrajectoryDataset, tmp_path: Path
+) -> None:
+    name, kwargs, _ = MODEL_ESTIMATORS[variant]
+    kwargs = {**kwargs, "n_sim": 5} if name != "gp" else kwargs
+    model = MISGPOMDP(LQG, sources=lqg_sources, model_estimator=name, model_estimator_kwargs=kwargs, n_min=3, seed=0)
+    model.learn(200)
+    model.save(tmp_path / "agent.zip")
+    model.save_dataset(tmp_path / "data.npz")
+    loaded = MISGPOMDP.load(tmp_path / "agent.zip", env=gym.make(LQG), sources=TrajectoryDataset.load(tmp_path / "data.npz"))
+    assert loaded.model_estimator == name and loaded.model_estimator_kwargs == kwargs
+    before, after = model.target_model_estimator, loaded.target_model_estimator
+    assert type(after) is type(before) and after.config() == before.config()
+    buffer = loaded.trajectory_buffer
+    rows = slice(0, 50)
+    obs, act, nxt = buffer.observations[rows, 0], buffer.actions[rows, 0], buffer.next_observations[rows, 0]
+    if variant == "discrete":
+        np.testing.assert_allclose(after.posterior, before.posterior, atol=1e-12)
+        assert after.chosen == before.chosen
+    elif variant == "gp":  # refitted on the same most recent target transitions: the same model
+        np.testing.assert_allclose(after.log_prob(obs, act, nxt), before.log_prob(obs, act, nxt), rtol=1e-9)
+    else:  # the MSE-aware model is re-solved from fresh simulations: close, not identical
+        assert np.all(np.isfinite(after.log_prob(obs, act, nxt)))
+    loaded.learn(100, reset_num_timesteps=False)
+
+
+@pytest.mark.parametrize("variant", ["discrete", "rkhs"])
+def test_seeded_runs_with_simulations_are_reproducible(variant: str, lqg_sources: TrajectoryDataset) -> None:
+    name, kwargs, _ = MODEL_ESTIMATORS[variant]
+
+    def run() -> np.ndarray:
+        model = MISGPOMDP(
+            LQG, sources=lqg_sources, model_estimator=name, model_estimator_kwargs={**kwargs, "n_sim": 5}, n_min=3, seed=4
+        )
+        model.learn(200)
+        return model.get_policy_params()
+
+    np.testing.assert_array_equal(run(), run())
+
+
+def test_rkhs_on_cartpole_runs() -> None:
+    sources = collect_dataset(CARTPOLE, [{"masscart": 0.9}], [[0.05, 0.25, 1.5, 0.5]], episodes_per_pair=3, seed=0)
+    model = MISGPOMDP(
+        CARTPOLE,
+        sources=sources,
+        estimator="PD-MIS",
+        model_estimator="rkhs",
+        model_estimator_kwargs={"n_sim": 4, "coefficients": "rebalanced", "max_gp_samples": 100},
+        learning_rate=1e-3,
+        n_min=2,
+        ess_min=4,
+        seed=0,
+    )
+    model.learn(600)
+    estimator = model.target_model_estimator
+    assert isinstance(estimator, RKHSModelEstimator)
+    # Only the velocities are modelled; the positions are simulated with the GP's noise-free prediction.
+    assert estimator.likelihood.coordinates.tolist() == [1, 3]
+    assert np.isfinite(model.estimate_gradient()).all()
+
+
+# -- bad input: clear errors before any training --------------------------------------------------------------------
+
+BAD_INPUT: list[tuple[dict[str, Any], type[Exception], str]] = [
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"max_gp_samples": 0}},
+        ValueError,
+        r"max_gp_samples must be a positive integer, got 0",
+    ),
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"max_gp_samples": 2.5}},
+        ValueError,
+        r"max_gp_samples must be a positive integer",
+    ),
+    (
+        {"model_estimator": "rkhs", "model_estimator_kwargs": {"max_gp_samples": True}},
+        ValueError,
+        r"max_gp_samples must be a positive integer",
+    ),
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"kernel": "rbf"}},
+        ValueError,
+        r"model_estimator_kwargs of 'gp':.*'kernel'",
+    ),
+    (
+        {"model_estimator": "rkhs", "model_estimator_kwargs": {"lambda": 1.0}},
+        ValueError,
+        r"model_estimator_kwargs of 'rkhs':.*'lambda'",
+    ),
+    ({"model_estimator": "gp", "model_estimator_kwargs": {"rho": -1.0}}, ValueError, r"rho must be a positive number"),
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"noise_std": 0.0}},
+        ValueError,
+        r"noise_std must be a positive number",
+    ),
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"likelihood": "laplace"}},
+        ValueError,
+        r"unknown likelihood 'laplace'",
+    ),
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"fit_hyperparameters": "yes"}},
+        ValueError,
+        r"fit_hyperparameters must be",
+    ),
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"lengthscales": [1.0, 1.0, 1.0]}},
+        ValueError,
+        r"lengthscales has 3 values but the GP inputs",
+    ),
+    (
+        {"model_estimator": "gp", "model_estimator_kwargs": {"stochastic_coordinates": [3]}},
+        ValueError,
+        r"stochastic_coordinates \(3,\) are not indices",
+    ),
+    ({"model_estimator": "gp", "model_estimator_kwargs": [1, 2]}, TypeError, r"model_estimator_kwargs must be a dict"),
+    (
+        {"model_estimator": "discrete", "model_estimator_kwargs": {"candidates": []}},
+        ValueError,
+        r"candidates must be a non-empty list",
+    ),
+    ({"source_models": "estimated", "source_model_kwargs": {"depth": 3}}, ValueError, r"source_model_kwargs: .*'depth'"),
+    (
+        {"source_models": "estimated", "source_model_kwargs": {"max_gp_samples": 0}},
+        ValueError,
+        r"max_gp_samples must be a positive",
+    ),
+    (
+        {"source_model_kwargs": {"max_gp_samples": 10}},
+        ValueError,
+        r"source_model_kwargs is only used with source_models='estimated'",
+    ),
+]
+
+
+@pytest.mark.parametrize(("kwargs", "error", "match"), BAD_INPUT, ids=[m for _, _, m in BAD_INPUT])
+def test_bad_model_estimation_input(kwargs: dict[str, Any], error: type[Exception], match: str) -> None:
+    with pytest.raises(error, match=match):
+        MISGPOMDP(LQG, **kwargs)
+
+
+def test_no_warning_for_a_clean_estimated_run(lqg_sources: TrajectoryDataset) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = MISGPOMDP(LQG, sources=lqg_sources, model_estimator="rkhs", model_estimator_kwargs={"n_sim": 5}, seed=0)
+        model.learn(100)

@@ -174,3 +174,40 @@ def test_candidates_with_other_spaces_are_refused() -> None:
     one_d = {"A": [[1.0]], "B": [[1.0]], "Q": [[0.9]], "R": [[0.9]]}  # a 1-D LQR: other spaces than the 2-D target
     with pytest.raises(ValueError, match=r"candidates\[0\] .*: spaces \(1,\) / \(1,\) differ from the target's \(2,\)"):
         MISGPOMDP(LQR, model_estimator="discrete", model_estimator_kwargs={"candidates": [one_d]})
+
+
+MINIGOLF_POLICY = {"features": "polynomial", "degree": 3, "scale": 20.0, "bias": True}
+
+
+def test_a_candidate_that_cannot_explain_the_data_is_dropped() -> None:
+    # A putter half as long rolls at most a quarter as far: most target transitions have zero density under it. It is
+    # the prior's choice before any data (index 0), so the first target batch arrives with zero density under the
+    # current target model -- a modelling failure, not corrupt data: the batch is kept and the candidate dropped.
+    model = discrete_model(
+        MINIGOLF,
+        None,
+        [{"putter_length": 0.5}, {"putter_length": 1.0}],
+        estimator_kwargs={"n_sim": 5},
+        n_min=5,
+        ess_min=10,
+        policy_kwargs={**MINIGOLF_POLICY, "theta_init": [0.5, 8.0, -8.0, 4.0]},
+    )
+    estimator = model.target_model_estimator
+    assert estimator.chosen == 0
+    model.learn(100)
+    assert estimator.posterior[0] == 0.0 and estimator.chosen == 1
+    assert np.isfinite(model.estimate_gradient()).all()
+
+
+def test_candidates_that_cannot_explain_the_data_are_an_error() -> None:
+    model = discrete_model(
+        MINIGOLF,
+        None,
+        [{"putter_length": 0.5}, {"putter_length": 0.4}],
+        estimator_kwargs={"n_sim": 5},
+        n_min=5,
+        ess_min=10,
+        policy_kwargs={**MINIGOLF_POLICY, "theta_init": [0.5, 8.0, -8.0, 4.0]},
+    )
+    with pytest.raises(ValueError, match="every candidate of the discrete model estimator gives zero density"):
+        model.learn(100)

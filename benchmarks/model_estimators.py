@@ -2,10 +2,12 @@
 Benchmark: cost of the model estimators on the paper's cart-pole transfer setting (PD-MIS, 5 source tasks x 10
 policies x 10 episodes, SGD 1e-3, n_min 3, ESS_min 20; the variants of sb3_mistransfer.experiments.unknown_dynamics).
 
-For each model estimator: construction time (source models, first fit), wall time per iteration next to the
-ideal run's (as a ratio), the part of it spent estimating the model (``update`` + recomputing the target column of
-the cache), and how that part grows with the iteration count (log-log slope against the number of stored
-trajectories: the target column covers every stored trajectory, so about 1 is expected once the GP is full).
+For each model estimator: construction time (source models, first fit), wall time per iteration, its computations
+(everything but stepping the env: the runs collect different batches) next to the ideal run's (as a ratio), the
+part spent estimating the model (``update`` + recomputing the target column of
+the cache) in the first and last quarter of the run, and that part per 1000 stored trajectories: the fit itself is
+bounded (capped GP, ``n_sim`` simulated trajectories), but the target column covers every stored trajectory, so
+the estimation time grows linearly with the data (a constant time per 1000 trajectories).
 
     python benchmarks/model_estimators.py                       # 40 iterations each, default BLAS threads
     python benchmarks/model_estimators.py --threads 1 --iterations 20 --variants ideal gp
@@ -21,6 +23,7 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--iterations", type=int, default=40, help="gradient steps per run (default 40)")
     parser.add_argument("--threads", type=int, default=None, help="BLAS/OpenMP threads (default: library default)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sources and the runs (default 0)")
+    parser.add_argument("--gp-only", action="store_true", help="only time the GP fit and prediction at the caps")
     parser.add_argument(
         "--variants",
         nargs="+",
@@ -44,56 +47,98 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from sb3_mistransfer.experiments.unknown_dynamics import make_model, make_sources  # noqa: E402
+from sb3_mistransfer import collect_dataset  # noqa: E402
+from sb3_mistransfer.experiments.unknown_dynamics import ENV_IDS, MINIGOLF_POLICY, SOURCES, make_model, make_sources  # noqa: E402
+from sb3_mistransfer.models.base import ModelContext  # noqa: E402
+from sb3_mistransfer.models.gp import GPSettings, fit_gp_model, fit_kernel  # noqa: E402
+
+
+def gp_timing() -> None:
+    """Fit (noise by marginal likelihood) and prediction times of the GP at the paper's caps."""
+    import gymnasium as gym
+
+    print("| GP | inputs x outputs | fit (s) | fit with hyper-parameters (s) | predict 100k transitions (s) |")
+    print("|---|---|---|---|---|")
+    for env, cap, policy_kwargs in (("cartpole", 250, None), ("minigolf", 1000, MINIGOLF_POLICY)):
+        env_id = ENV_IDS[env]
+        data = collect_dataset(env_id, [{}], SOURCES[env]["policy_params"][4:6], 60, seed=0, policy_kwargs=policy_kwargs)
+        mask = data.mask
+        obs, actions, next_obs = data.observations[mask], data.actions[mask], data.next_observations[mask]
+        made = gym.make(env_id)
+        unwrapped = made.unwrapped
+        context = ModelContext(
+            env_id,
+            unwrapped.task,
+            made.observation_space,
+            made.action_space,
+            20,
+            0.99,
+            np.random.default_rng(0),
+            stochastic_coordinates=unwrapped.stochastic_coordinates,
+            transition_noise=unwrapped.transition_noise,
+        )
+        settings = GPSettings(max_gp_samples=cap)
+        likelihood = settings.make_likelihood(context)
+        train = (obs[-cap:], actions[-cap:], next_obs[-cap:])
+        start = time.perf_counter()
+        model = fit_gp_model(*train, likelihood, settings, context)
+        fit = time.perf_counter() - start
+        start = time.perf_counter()
+        fit_kernel(*train, likelihood, settings, context)
+        hyper = time.perf_counter() - start
+        queries = np.resize(np.arange(obs.shape[0]), 100_000)
+        start = time.perf_counter()
+        model.log_prob(obs[queries], actions[queries], next_obs[queries])
+        predict = time.perf_counter() - start
+        shape = f"{obs.shape[1] + actions.shape[1]} x {likelihood.n_modelled + likelihood.n_auxiliary}"
+        print(f"| {env}, {cap} samples | {shape} | {fit:.3f} | {hyper:.2f} | {predict:.3f} |")
+    print()
 
 
 def time_variant(variant: str, sources: Any, iterations: int, seed: int) -> dict[str, Any]:
-    """Build and run one variant, timing every iteration and its model-estimation part."""
+    """Build and run one variant, timing every iteration, its computations and its model-estimation part."""
     start = time.perf_counter()
     model = make_model("cartpole", variant, seed, sources)
     build = time.perf_counter() - start
     estimator, buffer = model.target_model_estimator, model.trajectory_buffer
     assert estimator is not None and buffer is not None
-    spent = [0.0]
+    clocks = {"compute": 0.0, "estimation": 0.0}
 
-    def timed(method: Any) -> Any:
+    def timed(method: Any, *names: str) -> Any:
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             begin = time.perf_counter()
             try:
                 return method(*args, **kwargs)
             finally:
-                spent[0] += time.perf_counter() - begin
+                for name in names:
+                    clocks[name] += time.perf_counter() - begin
 
         return wrapper
 
+    # Everything but stepping the env: batch size, storing the batch (and estimating the model), the gradient step.
+    model.next_batch_size = timed(model.next_batch_size, "compute")  # type: ignore[method-assign]
+    model._add_batch = timed(model._add_batch, "compute")  # type: ignore[method-assign]
+    model.train = timed(model.train, "compute")  # type: ignore[method-assign]
     if not estimator.fixed:
-        estimator.update = timed(estimator.update)  # type: ignore[method-assign]
-        buffer.set_target_model = timed(buffer.set_target_model)  # type: ignore[method-assign]
-    per_iteration, estimation, stored = [], [], []
+        estimator.update = timed(estimator.update, "estimation")  # type: ignore[method-assign]
+        buffer.set_target_model = timed(buffer.set_target_model, "estimation")  # type: ignore[method-assign]
+    rows: dict[str, list[float]] = {"per_iteration": [], "compute": [], "estimation": [], "stored": []}
     for k in range(iterations):
-        spent[0] = 0.0
+        clocks["compute"] = clocks["estimation"] = 0.0
         begin = time.perf_counter()
         model.learn(total_timesteps=1, reset_num_timesteps=k == 0)  # exactly one iteration (a whole batch)
-        per_iteration.append(time.perf_counter() - begin)
-        estimation.append(spent[0])
-        stored.append(len(buffer))
-    return {
-        "build": build,
-        "per_iteration": np.array(per_iteration),
-        "estimation": np.array(estimation),
-        "stored": np.array(stored),
-    }
-
-
-def slope(x: np.ndarray, y: np.ndarray) -> float:
-    """Log-log slope of y against x (``nan`` when y is zero)."""
-    if np.any(y <= 0):
-        return float("nan")
-    return float(np.polyfit(np.log(x), np.log(y), 1)[0])
+        rows["per_iteration"].append(time.perf_counter() - begin)
+        rows["compute"].append(clocks["compute"])
+        rows["estimation"].append(clocks["estimation"])
+        rows["stored"].append(len(buffer))
+    return {"build": build, **{key: np.array(values) for key, values in rows.items()}}
 
 
 def main() -> None:
-    print(f"threads: {ARGS.threads or 'library default'}, iterations: {ARGS.iterations}, seed: {ARGS.seed}")
+    print(f"threads: {ARGS.threads or 'library default'}, iterations: {ARGS.iterations}, seed: {ARGS.seed}\n")
+    gp_timing()
+    if ARGS.gp_only:
+        return
     start = time.perf_counter()
     sources = make_sources("cartpole", ARGS.seed)
     print(f"sources: {sources} collected in {time.perf_counter() - start:.1f} s\n")
@@ -101,19 +146,20 @@ def main() -> None:
     quarter = max(1, ARGS.iterations // 4)
     reference = results.get("ideal")
     print(
-        "| variant | build (s) | s / iteration | ratio to ideal | estimation s / iteration (first, last quarter) "
-        "| estimation share | estimation growth (slope vs stored trajectories) | stored trajectories |"
+        "| variant | build (s) | s / iteration | compute s / iteration | compute ratio to ideal "
+        "| estimation s / iteration (first, last quarter) | estimation s per 1000 stored trajectories "
+        "(first, last quarter) | stored trajectories |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for variant, r in results.items():
-        mean = float(r["per_iteration"].mean())
-        ratio = mean / float(reference["per_iteration"].mean()) if reference is not None else float("nan")
+        compute = float(r["compute"].mean())
+        ratio = compute / float(reference["compute"].mean()) if reference is not None else float("nan")
         first, last = r["estimation"][:quarter].mean(), r["estimation"][-quarter:].mean()
-        share = r["estimation"].sum() / r["per_iteration"].sum()
-        growth = slope(r["stored"][quarter:], r["estimation"][quarter:]) if last > 0 else float("nan")
+        per_1000 = 1000 * r["estimation"] / r["stored"]
         print(
-            f"| {variant} | {r['build']:.1f} | {mean:.3f} | {ratio:.2f} | {first:.3f}, {last:.3f} | {share:.0%} | "
-            f"{growth:.2f} | {r['stored'][0]} -> {r['stored'][-1]} |"
+            f"| {variant} | {r['build']:.1f} | {r['per_iteration'].mean():.3f} | {compute:.3f} | {ratio:.2f} | "
+            f"{first:.3f}, {last:.3f} | {per_1000[:quarter].mean():.3f}, {per_1000[-quarter:].mean():.3f} | "
+            f"{r['stored'][0]} -> {r['stored'][-1]} |"
         )
 
 

@@ -10,18 +10,24 @@ they use the library default.
 
 import contextlib
 from collections.abc import Iterator
+from typing import Any
 
 try:
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import ThreadpoolController
 except ImportError:  # optional dependency
-    threadpool_limits = None
+    ThreadpoolController = None
+
+_controller: Any = None
 
 
 @contextlib.contextmanager
 def single_threaded_blas() -> Iterator[None]:
     """Run the enclosed block with one BLAS thread (no-op without ``threadpoolctl``)."""
-    if threadpool_limits is None:
+    global _controller
+    if ThreadpoolController is None:
         yield
         return
-    with threadpool_limits(limits=1, user_api="blas"):
+    if _controller is None:  # inspecting the loaded libraries costs ~1 ms: once per process
+        _controller = ThreadpoolController()
+    with _controller.limit(limits=1, user_api="blas"):
         yield

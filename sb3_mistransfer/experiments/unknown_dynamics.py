@@ -213,7 +213,9 @@ def run(
     seconds = time.perf_counter() - start
     vec_env = model.get_env()
     assert vec_env is not None
-    returns, _ = evaluate_policy(model, vec_env, n_eval_episodes=eval_episodes, deterministic=False, return_episode_rewards=True)
+    returns, _ = evaluate_policy(
+        model, vec_env, n_eval_episodes=eval_episodes, deterministic=False, return_episode_rewards=True
+    )
     estimator = model.target_model_estimator
     return SmokeResult(
         env,

@@ -34,14 +34,7 @@ from sb3_mistransfer.models.base import TransitionModel
 from sb3_mistransfer.models.gaussian_process import KernelParameters, squared_exponential
 from sb3_mistransfer.models.gp import GPModelEstimator, GPTransitionModel, random_subset
 from sb3_mistransfer.models.likelihoods import Likelihood
-from sb3_mistransfer.models.simulation import (
-    Behaviour,
-    behaviour_prefix_log_density,
-    initial_states,
-    mixture_rows,
-    policy_prefix_log_densities,
-    simulate,
-)
+from sb3_mistransfer.models.simulation import Behaviour, initial_states, mixture_log_weights, mixture_rows, simulate
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
@@ -131,12 +124,16 @@ class KernelExpansionModel(GPTransitionModel):
     def predict_targets(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         x = self.inputs(obs, actions)
         out = np.empty((x.shape[0], self.coefficients.shape[1]))
+        remaining = list(range(len(self.kernels)))
         with single_threaded_blas():
-            for k, kernel in enumerate(self.kernels):
+            while remaining:  # variables with the same kernel share its evaluation
+                kernel = self.kernels[remaining[0]]
+                group = [k for k in remaining if self.kernels[k].same_kernel(kernel)]
                 for start in range(0, x.shape[0], 1024):
                     chunk = slice(start, start + 1024)
                     block = squared_exponential(x[chunk], self.points, kernel.rho, kernel.lengthscales)
-                    out[chunk, k] = block @ self.coefficients[:, k]
+                    out[chunk, group] = block @ self.coefficients[:, group]
+                remaining = [k for k in remaining if k not in group]
         return out
 
     def predict_auxiliary(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -248,12 +245,7 @@ class RKHSModelEstimator(GPModelEstimator):
             rng,
             self.context.is_terminal,
         )
-        if target:
-            target_prefix = policy_prefix_log_densities(rollouts, [comps[j] for j in target])
-            log_mixture = np.logaddexp.reduce(target_prefix + np.log(sizes[target] / sizes[target].sum()), axis=2)
-            log_w = behaviour_prefix_log_density(rollouts, current) - log_mixture
-        else:
-            log_w = np.zeros(rollouts.mask.shape)
+        log_w = mixture_log_weights(rollouts, current, [comps[j] for j in target]) if target else np.zeros(rollouts.mask.shape)
         n_valid = int(rollouts.mask.sum())
         pick = random_subset(n_valid, self.max_points, rng)
         obs, actions, _ = rollouts.valid()

@@ -167,6 +167,20 @@ def behaviour_prefix_log_density(rollouts: Rollouts, behaviour: Behaviour) -> np
     return np.cumsum(np.where(rollouts.mask, per_step, 0.0), axis=1)
 
 
+def mixture_log_weights(rollouts: Rollouts, target: Behaviour, components: Sequence["StoredComponent"]) -> np.ndarray:
+    """
+    Prefix log-weights from the trajectory mixture ``sum_j (n_j / n) pi_j`` of the components to ``target``.
+
+    :param rollouts: simulated trajectories (drawn from the mixture)
+    :param target: the policy the expectation is taken under
+    :param components: the mixture's components (their sizes are the mixture weights)
+    :return: ``(R, T)`` ``log pi_target(prefix) - log sum_j (n_j / n) pi_j(prefix)``
+    """
+    sizes = np.array([c.size for c in components], dtype=np.float64)
+    log_mixture = np.logaddexp.reduce(policy_prefix_log_densities(rollouts, components) + np.log(sizes / sizes.sum()), axis=2)
+    return behaviour_prefix_log_density(rollouts, target) - log_mixture
+
+
 def model_log_likelihood(rollouts: Rollouts, model: TransitionModel) -> np.ndarray:
     """``(R,)`` sum over valid steps of a transition model's log-density of the simulated next states."""
     per_step = np.zeros(rollouts.mask.shape)
@@ -183,6 +197,7 @@ __all__ = [
     "Rollouts",
     "behaviour_prefix_log_density",
     "initial_states",
+    "mixture_log_weights",
     "mixture_rows",
     "model_log_likelihood",
     "policy_prefix_log_densities",

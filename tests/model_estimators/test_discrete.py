@@ -68,7 +68,7 @@ def test_posterior_concentrates_on_the_true_candidate(
     np.testing.assert_allclose(estimator.posterior, np.exp(log_posterior - logsumexp(log_posterior)), atol=1e-12)
     model.learn(1, reset_num_timesteps=False)
     log_posterior = dense_log_posterior(model)  # incremental over batches = recomputed over all target data
-    np.testing.assert_allclose(estimator.posterior, np.exp(log_posterior - logsumexp(log_posterior)), atol=1e-12)
+    np.testing.assert_allclose(estimator._log_prior + estimator._log_likelihood, log_posterior, rtol=1e-12)
     model.dump_logs()
     logged = (tmp_path / "progress.csv").read_text().splitlines()
     assert "train/model_chosen" in logged[0] and "train/model_posterior_max" in logged[0]
@@ -211,3 +211,14 @@ def test_candidates_that_cannot_explain_the_data_are_an_error() -> None:
     )
     with pytest.raises(ValueError, match="every candidate of the discrete model estimator gives zero density"):
         model.learn(100)
+
+
+def test_the_choice_is_among_the_candidates_the_data_allow(lqg_sources: TrajectoryDataset) -> None:
+    model = discrete_model(LQG, lqg_sources, [{"A": 1.0}, {"A": 1.1}, {"A": 0.9}])
+    estimator = model.target_model_estimator
+    # Candidate 0 has the smallest bound but gave zero density to a target transition: it cannot be the model.
+    estimator._log_likelihood = np.array([-np.inf, -10.0, -12.0])
+    estimator.bound_terms = lambda buffer: (np.array([-5.0, 0.0, 0.0]), np.zeros((3, 3)), 0.0, 0.0)  # type: ignore[method-assign]
+    assert estimator._choose(model.trajectory_buffer) == 1  # equal bounds: the higher posterior
+    estimator._log_likelihood = np.array([-1.0, -10.0, -12.0])
+    assert estimator._choose(model.trajectory_buffer) == 0

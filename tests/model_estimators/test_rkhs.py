@@ -156,3 +156,33 @@ def test_rebalanced_solution_moves_from_the_sources_to_the_gp_mean(lqg_sources: 
     last = distances(model)
     assert last["star_bar"] < 0.2 * last["bar_src"]
     assert last["star_bar"] / last["bar_src"] < 0.5 * first["star_bar"] / first["bar_src"]
+
+
+def test_importance_weights_of_the_simulated_target_mixture(lqg_sources: TrajectoryDataset) -> None:
+    from sb3_mistransfer.models.simulation import Behaviour, mixture_log_weights, simulate
+
+    model = rkhs_model(lqg_sources, "bound")
+    model.learn(100)
+    model.set_policy_params(np.array([-0.5]))
+    model.batch_episodes = 2
+    model.learn(40, reset_num_timesteps=False)  # two target batches, of 5 episodes at -0.3 and 2 at -0.5
+    buffer = model.trajectory_buffer
+    target = [c for c in buffer.components if c.task_index == 0]
+    family = model.policy.density_family()
+    current = Behaviour(family, np.array([-0.4]))
+    rollouts = simulate(
+        buffer.tasks[1].model.sample,
+        buffer.observations[:6, 0],
+        [current],
+        np.zeros(6, dtype=int),
+        20,
+        np.random.default_rng(0),
+    )
+    log_w = mixture_log_weights(rollouts, current, target)
+    # Direct: prod_l pi(-0.4) / sum_j (n_j / n_tgt) prod_l pi_j, with the sizes of the two batches.
+    obs, act = rollouts.observations, rollouts.actions
+    prefix = [np.cumsum(family.log_prob(np.array([p]), obs, act), axis=1) for p in (-0.4, *[c.params[0] for c in target])]
+    sizes = np.array([c.size for c in target], dtype=float)
+    assert sizes.tolist() == [5.0, 2.0]
+    mixture = np.log(sum(s / sizes.sum() * np.exp(p) for s, p in zip(sizes, prefix[1:], strict=True)))
+    np.testing.assert_allclose(log_w, prefix[0] - mixture, rtol=1e-10, atol=1e-10)

@@ -357,3 +357,15 @@ def test_no_warning_for_a_clean_estimated_run(lqg_sources: TrajectoryDataset) ->
         warnings.simplefilter("error")
         model = MISGPOMDP(LQG, sources=lqg_sources, model_estimator="rkhs", model_estimator_kwargs={"n_sim": 5}, seed=0)
         model.learn(100)
+
+
+def test_the_gp_trains_on_the_most_recent_target_transitions(lqg_sources: TrajectoryDataset) -> None:
+    model = MISGPOMDP(
+        LQG, sources=lqg_sources, model_estimator="gp", model_estimator_kwargs={"max_gp_samples": 70}, n_min=3, seed=0
+    )
+    model.learn(300)
+    buffer = model.trajectory_buffer
+    rows = buffer.task_of_rows() == 0
+    mask = buffer.mask[rows]
+    recent = np.concatenate([buffer.observations[rows][mask], np.clip(buffer.actions[rows][mask], -8, 8)], axis=1)[-70:]
+    np.testing.assert_array_equal(model.target_model_estimator.gp_model.gp.inputs, recent)

@@ -105,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     except ValueError as error:
         print(f"model_estimator='ideal' is refused:\n  {error}\n")
 
-    settings: dict[str, Any] = {"optimizer": "adam", "learning_rate": 0.05, "n_min": 5, "ess_min": 20, "seed": args.seed}
+    settings: dict[str, Any] = {"optimizer": "adam", "learning_rate": 0.2, "n_min": 5, "ess_min": 20, "seed": args.seed}
     learners = {
         "PD-MIS, GP target + GP sources": MISGPOMDP(
             "LinearPolicy",

@@ -86,7 +86,16 @@ class GPSettings:
             raise ValueError(f"stochastic_coordinates must be a list of observation indices, got {coordinates!r}")
 
     def make_likelihood(self, context: ModelContext) -> Likelihood:
-        """:return: the noise family bound to the context's observation space and stochastic coordinates."""
+        """
+        :param context: the target context (spaces and the env's declarations)
+        :return: the noise family bound to the context's spaces and stochastic coordinates
+        """
+        scales = np.atleast_1d(np.asarray(self.lengthscales, dtype=np.float64))
+        n_inputs = context.obs_dim + context.action_dim
+        if scales.size not in (1, n_inputs):
+            raise ValueError(
+                f"lengthscales has {scales.size} values but the GP inputs (observation, action) have {n_inputs} dimensions"
+            )
         likelihood = make_likelihood(self.likelihood, context.transition_noise, self.noise_std, self.predict_change)
         coordinates = self.stochastic_coordinates
         likelihood.bind(
@@ -297,17 +306,8 @@ class GPModelEstimator(ModelEstimator):
     def setup(self, context: ModelContext) -> None:
         super().setup(context)
         self.likelihood = self.settings.make_likelihood(context)
-        self._check_lengthscales(context)
         self.plugin = prior_model(self.settings, self.likelihood, context)
         self.model: GPTransitionModel = self.plugin
-
-    def _check_lengthscales(self, context: ModelContext) -> None:
-        scales = np.atleast_1d(np.asarray(self.settings.lengthscales, dtype=np.float64))
-        n_inputs = context.obs_dim + context.action_dim
-        if scales.size not in (1, n_inputs):
-            raise ValueError(
-                f"lengthscales has {scales.size} values but the GP inputs (observation, action) have {n_inputs} dimensions"
-            )
 
     @property
     def gp_model(self) -> GPTransitionModel:

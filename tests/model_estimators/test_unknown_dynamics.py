@@ -369,3 +369,8 @@ def test_the_gp_trains_on_the_most_recent_target_transitions(lqg_sources: Trajec
     mask = buffer.mask[rows]
     recent = np.concatenate([buffer.observations[rows][mask], np.clip(buffer.actions[rows][mask], -8, 8)], axis=1)[-70:]
     np.testing.assert_array_equal(model.target_model_estimator.gp_model.gp.inputs, recent)
+
+
+def test_bad_source_model_settings_fail_before_training(lqg_sources: TrajectoryDataset) -> None:
+    with pytest.raises(ValueError, match=r"lengthscales has 3 values but the GP inputs \(observation, action\) have 2"):
+        MISGPOMDP(LQG, sources=lqg_sources, source_models="estimated", source_model_kwargs={"lengthscales": [1.0, 2.0, 3.0]})

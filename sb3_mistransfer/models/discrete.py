@@ -151,7 +151,7 @@ class DiscreteModelEstimator(ModelEstimator):
         obs = np.zeros((2, context.obs_dim))
         actions = np.zeros((2, context.action_dim))
         try:
-            next_obs = np.asarray(model.sample(obs, actions, np.random.default_rng(0)), dtype=np.float64)  # type: ignore[attr-defined]
+            next_obs = np.asarray(model.sample(obs, actions, context.rng), dtype=np.float64)  # type: ignore[attr-defined]
             values = np.asarray(model.log_prob(obs, actions, next_obs))
         except Exception as error:
             raise ValueError(
@@ -269,6 +269,8 @@ class DiscreteModelEstimator(ModelEstimator):
             model_logs = np.stack(
                 [model_log_likelihood(own, model if k == 0 else task.model) for k, task in enumerate(tasks)], axis=1
             )
+            if not np.all(np.isfinite(model_logs[:, 0])):
+                raise ValueError(f"candidate {self.labels[h]} gives zero density to transitions it sampled itself")
             log_mixture = logsumexp(log_sizes + policy_logs + model_logs[:, task_of], axis=1) - np.log(n)
             log_current = behaviour_prefix_log_density(own, current)[:, -1] + model_logs[:, 0]
             log_d2[h] = float(logsumexp(log_current - log_mixture) - np.log(r))
@@ -292,7 +294,10 @@ class DiscreteModelEstimator(ModelEstimator):
         else:
             # With the current policy's own batch in the mixture, p / q_alpha <= 1 / alpha_0: d_2 cannot overflow.
             bound = np.exp(log_d2) / len(buffer) + 8.0 * alpha_tgt / alpha_0**2 * expected_kl
-        bound = np.where(np.isnan(bound), np.inf, bound)
+        if np.any(np.isnan(bound)):
+            raise ValueError(
+                f"the bound of Theorem 4.1 is undefined for candidates {np.flatnonzero(np.isnan(bound)).tolist()}"
+            )
         self.bound = bound
         posterior = np.nan_to_num(posterior, nan=0.0)
         # A candidate that gives zero density to an observed target transition cannot be the target's model (and would

@@ -25,6 +25,7 @@ MODEL_ESTIMATORS: dict[str, tuple[str, dict[str, Any], str]] = {
     "gp": ("gp", GP_LQG, "known"),
     "rkhs": ("rkhs", GP_LQG, "known"),
     "gp-estimated-sources": ("gp", GP_LQG, "estimated"),
+    "ideal-estimated-sources": ("ideal", {}, "estimated"),
 }
 
 
@@ -65,7 +66,7 @@ def test_every_estimator_runs_with_every_model_estimator(estimator: str, variant
         sources=lqg_sources,
         estimator=estimator,
         model_estimator=name,
-        model_estimator_kwargs={**kwargs, "n_sim": 5} if name != "gp" else kwargs,
+        model_estimator_kwargs={**kwargs, "n_sim": 5} if name in ("discrete", "rkhs") else kwargs or None,
         source_models=source_models,
         n_min=3,
         ess_min=6,

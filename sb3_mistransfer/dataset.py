@@ -25,6 +25,7 @@ import numpy as np
 from envs.vec_env import MisTransferVecEnv, batching_problem
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily, density_family
+from sb3_mistransfer.common.tasks import env_identity
 
 FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
 FORMAT_VERSION = 1
@@ -543,6 +544,10 @@ def collect_dataset(
     stream: its episodes run one after the other in one env reset with that env seed, its actions drawn from that
     policy generator. The dataset is reproducible and no two generators share a stream.
 
+    Each component records the task identity of its env (:mod:`sb3_mistransfer.common.tasks`: the env's
+    ``gym.make`` kwargs with the entry point's defaults, then its ``task`` attribute), which a learner compares with
+    its target's to tell its own dynamics from other tasks.
+
     :param env_id: gymnasium id (its package must be imported, e.g. ``import envs``)
     :param tasks: ``gym.make`` kwargs per source task (``max_episode_steps`` allowed)
     :param policy_params: flat behaviour parameters theta_j, one row per policy
@@ -583,9 +588,8 @@ def collect_dataset(
                     f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(policy_kwargs or {})} on "
                     f"{env_id} has {family.n_mean_params} parameters"
                 )
-            recorded_task = dict(
-                getattr(env.unwrapped, "task", {k: v for k, v in make_kwargs.items() if k != "max_episode_steps"})
-            )
+            # The task identity the learner compares with its target's (env.spec kwargs, then a `task` attribute).
+            recorded_task = env_identity(env)[1]
             env_seed, policy_seed = task_seeds[k].spawn(2)
             if batching_problem(env) is None:
                 block = _collect_batched(

@@ -10,6 +10,7 @@ from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
 from sb3_mistransfer.common.trajectory_storage import validate_cap
 from sb3_mistransfer.estimators import ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.models import make_model_estimator
+from sb3_mistransfer.models.source_models import source_model_settings
 
 if TYPE_CHECKING:
     from sb3_mistransfer.dataset import TrajectoryDataset
@@ -136,6 +137,18 @@ def _validate_cap(model: "MISGPOMDP") -> None:
         )
 
 
+def _validate_source_models(model: "MISGPOMDP") -> None:
+    if model.source_models not in SOURCE_MODELS:
+        raise ValueError(f"unknown source_models {model.source_models!r}; expected one of {SOURCE_MODELS}")
+    if model.source_model_kwargs is not None:
+        if model.source_models != "estimated":
+            raise ValueError("source_model_kwargs is only used with source_models='estimated'")
+        if not isinstance(model.source_model_kwargs, dict):
+            raise TypeError(f"source_model_kwargs must be a dict, got {type(model.source_model_kwargs).__name__}")
+    if model.source_models == "estimated":
+        source_model_settings(model.source_model_kwargs)
+
+
 def validate_hyperparameters(model: "MISGPOMDP") -> None:
     """
     Check every hyper-parameter of ``model``, alone and in combination, and normalise names in place (estimator,
@@ -171,10 +184,7 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
     _validate_cap(model)
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
     make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
-    if model.source_models not in SOURCE_MODELS:
-        raise ValueError(f"unknown source_models {model.source_models!r}; expected one of {SOURCE_MODELS}")
-    if model.source_models == "estimated":
-        raise ValueError("source_models='estimated' is not available in this version; use 'known'")
+    _validate_source_models(model)
     if not _finite_number(model.gamma) or not 0.0 <= float(model.gamma) <= 1.0:
         raise ValueError(f"gamma must be a number in [0, 1], got {model.gamma!r}")
     if model.horizon is not None:

@@ -50,7 +50,7 @@ def test_target_and_recorded_sources_use_the_same_identity() -> None:
 
 def test_sources_of_another_gravity_are_not_the_targets_dynamics() -> None:
     # g = 10 data into a g = 2 target used to be weighted as sample reuse (task read as {} for both): now refused.
-    sources = collect_dataset("Pendulum-v1", [{}], [[0.0, -1.0, -0.5]], episodes_per_pair=1, seed=0)
+    sources = collect_dataset("Pendulum-v1", [{}], [[0.0, -1.0, -0.5]], episodes_per_pair=2, seed=0)
     with pytest.raises(ValueError, match=r"target task Pendulum-v1 \{'g': 2.0\}.*Pendulum-v1 \{'g': 10.0\}"):
         MISGPOMDP(gym.make("Pendulum-v1", g=2.0), sources=sources)
     same = collect_dataset("Pendulum-v1", [{"g": 2.0}], [[0.0, -1.0, -0.5]], episodes_per_pair=2, seed=0)

@@ -81,22 +81,25 @@ def test_every_estimator_runs_with_every_model_estimator(estimator: str, variant
 
 
 def _relative_errors(history: TrajectoryDataset, n_sources: int, batches: int, variant: tuple) -> tuple[float, float]:
-    """Relative L1 errors of the per-decision weights and of the PD-MIS gradient against the ideal model's."""
+    """
+    Relative L1 errors of the per-decision weights and of the PD-MIS gradient against the ideal target model's.
+
+    The reference uses the same source models as the variant: with estimated sources it is the ideal target model
+    with the same estimated source models, whose own error comes from the source data and does not shrink as target
+    data grow.
+    """
     data = history.select_components(list(range(n_sources + batches)))
     theta = np.array([-0.35])
-    ideal = MISGPOMDP(LQG, sources=data, estimator="PD-MIS", seed=0)
     name, kwargs, source_models = variant
-    source_kwargs = GP_LQG if source_models == "estimated" else None
-    estimated = MISGPOMDP(
-        LQG,
-        sources=data,
-        estimator="PD-MIS",
-        model_estimator=name,
-        model_estimator_kwargs=kwargs,
-        source_models=source_models,
-        source_model_kwargs=source_kwargs,
-        seed=0,
-    )
+    sources = {
+        "sources": data,
+        "estimator": "PD-MIS",
+        "source_models": source_models,
+        "source_model_kwargs": GP_LQG if source_models == "estimated" else None,
+        "seed": 0,
+    }
+    ideal = MISGPOMDP(LQG, **sources)
+    estimated = MISGPOMDP(LQG, model_estimator=name, model_estimator_kwargs=kwargs, **sources)
     family = ideal.policy.density_family()
     w_ideal = np.exp(ideal.trajectory_buffer.log_mis_weights(family, theta))
     w_est = np.exp(estimated.trajectory_buffer.log_mis_weights(family, theta))
@@ -126,7 +129,8 @@ def test_estimates_approach_the_ideal_ones_as_target_data_grow(
     if variant[0] == "discrete":  # the posterior is on the true candidate after one batch: exactly the ideal weights
         np.testing.assert_allclose(weight_errors, 0.0, atol=1e-12)
         return
-    # Measured: weights 0.32 -> 0.13 -> 0.03 (all three), gradients 0.18-0.20 -> 0.03-0.09.
+    # Measured: weights 0.37 / 0.33 / 0.33 -> 0.13 -> 0.02-0.03 (gp, rkhs, gp with estimated sources against the ideal
+    # target with the same estimated sources; seeds 1-3 of the data: 0.18-0.46 -> 0.09-0.18 -> 0.02-0.03).
     assert weight_errors[0] > weight_errors[1] > weight_errors[2] and weight_errors[2] < 0.06
     assert gradient_errors[2] < 0.6 * gradient_errors[0]
 
@@ -161,7 +165,7 @@ def test_an_env_with_a_hidden_density_gives_results_close_to_the_ideal_ones(
 
 
 def test_sources_of_another_task_without_a_density_are_refused_naming_both_tasks() -> None:
-    sources = collect_dataset("Pendulum-v1", [{"g": 10.0}], [[0.0, -1.0, -0.5]], episodes_per_pair=1, seed=0)
+    sources = collect_dataset("Pendulum-v1", [{"g": 10.0}], [[0.0, -1.0, -0.5]], episodes_per_pair=2, seed=0)
     target = gym.make("Pendulum-v1", g=2.0)
     with pytest.raises(ValueError, match=r"Pendulum-v1 \{'g': 2.0\}.*Pendulum-v1 \{'g': 10.0\}.*model_estimator='gp'"):
         MISGPOMDP(target, sources=sources)

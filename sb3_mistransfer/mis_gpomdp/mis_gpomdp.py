@@ -4,7 +4,8 @@ import math
 import os
 import warnings
 from collections.abc import Callable
-from typing import Any, ClassVar, Literal, TypeVar
+from functools import partial
+from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -21,7 +22,6 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.lean_vec_env import wrap_env
 from sb3_mistransfer.common.seeding import RunSeeds
-from sb3_mistransfer.common.tasks import describe_task
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.config import (
@@ -39,6 +39,7 @@ from sb3_mistransfer.mis_gpomdp.estimation import (
     importance_weights,
     weights_ess,
 )
+from sb3_mistransfer.mis_gpomdp.log_schedule import LogInterval, LogSchedule
 from sb3_mistransfer.mis_gpomdp.policies import LinearPolicy
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
 from sb3_mistransfer.mis_gpomdp.target import (
@@ -47,10 +48,9 @@ from sb3_mistransfer.mis_gpomdp.target import (
     with_default_time_limit,
     with_default_time_limits,
 )
-from sb3_mistransfer.models import CancellingModelEstimator, ModelEstimator, make_model_estimator, make_task_model
+from sb3_mistransfer.mis_gpomdp.task_models import ModelChoice, build_task_models
+from sb3_mistransfer.models import ModelEstimator
 from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter, TransitionModel
-from sb3_mistransfer.models.ideal import ideal_unavailable_message
-from sb3_mistransfer.models.source_models import fit_source_models, source_model_settings, task_transitions_of
 
 SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
 
@@ -58,8 +58,6 @@ SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
 DEFAULT_ITERATIONS = 100
 #: default cap on the episodes of one adaptive batch (the ESS rule asks for at most ``ceil(ess_min)``)
 DEFAULT_MAX_BATCH_EPISODES = 1000
-#: log tables ``learn(log_interval="auto")`` writes per call, evenly spaced in env steps (plus the last iteration)
-AUTO_LOG_TABLES = 25
 
 
 def _is_policy_spec(value: Any, aliases: dict[str, type[BasePolicy]]) -> bool:
@@ -307,13 +305,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         return [sources]
 
     def _model_context(
-        self,
-        target: TargetTask,
-        gamma: float,
-        stream: str = "model_estimator",
-        source_tasks: SourceTasksGetter | None = None,
+        self, target: TargetTask, gamma: float, stream: str, source_tasks: SourceTasksGetter | None = None
     ) -> ModelContext:
-        """What the model estimators may know about the target (with their own random stream)."""
+        """What the model estimators may know about the target, with their own random stream."""
 
         def current_policy() -> tuple[Any, np.ndarray]:
             return self.policy.density_family(), self.policy.get_params()
@@ -334,37 +328,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
             source_tasks=source_tasks,
         )
 
-    def _target_model_estimator(
-        self, target: TargetTask, datasets: list[TrajectoryDataset], gamma: float, source_tasks: SourceTasksGetter
-    ) -> ModelEstimator | None:
-        """The target-model estimator of a transfer estimator (None for the on-policy ones, which need no densities)."""
-        if not self.is_transfer:
-            return None
-        estimator: ModelEstimator
-        other_tasks = sorted(
-            {describe_task(c.env_id, c.task) for d in datasets for c in d.components if c.task_key != target.key}
+    @property
+    def model_choice(self) -> ModelChoice:
+        """The configured densities: target-model estimator and source models."""
+        return ModelChoice(
+            self.is_transfer, self.model_estimator, self.model_estimator_kwargs, self.source_models, self.source_model_kwargs
         )
-        if self.model_estimator == "ideal" and target.model is None:
-            if other_tasks:
-                raise ValueError(ideal_unavailable_message(target.env_id, target.task, other_tasks))
-            # Sample reuse only: every component shares the target dynamics, so the model cancels exactly.
-            estimator = CancellingModelEstimator()
-        else:
-            estimator = make_model_estimator(self.model_estimator, self.model_estimator_kwargs)
-        estimator.setup(self._model_context(target, gamma, source_tasks=source_tasks))
-        return estimator
-
-    def _fit_estimated_sources(
-        self, target: TargetTask, datasets: list[TrajectoryDataset], gamma: float
-    ) -> dict[str, TransitionModel]:
-        """``source_models="estimated"``: one model per source task of the datasets, fitted on its data (Remark 4.1)."""
-        if self.source_models != "estimated" or not self.is_transfer:
-            return {}
-        transitions = task_transitions_of(datasets, target.key)
-        if not transitions:
-            return {}
-        settings = source_model_settings(self.source_model_kwargs)
-        return dict(fit_source_models(transitions, settings, self._model_context(target, gamma, "source_models")))
 
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
         """(Re)build the buffer and the target-model estimator for the current env and add ``datasets``."""
@@ -372,25 +341,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         check_vec_normalize(self.env)
         target = describe_target(self.env, self.horizon)
         gamma = float(target.gamma) if self._gamma_from_env and target.gamma is not None else float(self.gamma)
-        source_models = self._fit_estimated_sources(target, datasets, gamma)
-        resolved: dict[str, TransitionModel] = {}
-
-        def resolve(component: Component) -> TransitionModel:
-            if component.task_key not in resolved:
-                resolved[component.task_key] = self._resolve_model(target, source_models, component)
-            return resolved[component.task_key]
-
-        source_components: dict[str, Component] = {}  # the first component of every source task, in data order
-        for dataset in datasets:
-            for comp in dataset.components:
-                if comp.task_key != target.key:
-                    source_components.setdefault(comp.task_key, comp)
-
-        def source_tasks() -> dict[str, tuple[str, dict[str, Any], TransitionModel]]:
-            return {key: (c.env_id, dict(c.task), resolve(c)) for key, c in source_components.items()}
-
-        estimator = self._target_model_estimator(target, datasets, gamma, source_tasks)
-        buffer = self._new_buffer(target, estimator, gamma, resolve)
+        models = build_task_models(self.model_choice, target, datasets, partial(self._model_context, target, gamma))
+        estimator = models.estimator
+        buffer = self._new_buffer(target, estimator, gamma, models.resolve)
         for dataset in datasets:
             other_envs = sorted({c.env_id for c in dataset.components} - {target.env_id})
             if other_envs:
@@ -406,7 +359,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         # Commit only now: a refused dataset (load_dataset, set_env) leaves the model's data as it was.
         self.gamma = gamma
         self._target = target
-        self._estimated_source_models = source_models
+        self._estimated_source_models = models.estimated_sources
         self.target_model_estimator = estimator
         self.trajectory_buffer = buffer
 
@@ -431,29 +384,6 @@ class MISGPOMDP(OnPolicyAlgorithm):
             max_trajectories=self.max_trajectories,
             max_components=self.max_components,
         )
-
-    def _resolve_model(
-        self, target: TargetTask, estimated: dict[str, TransitionModel], component: Component
-    ) -> TransitionModel:
-        """
-        The density of a source task: exact (``source_models="known"``) or fitted from its data ("estimated").
-
-        :param target: the target task (for messages)
-        :param estimated: the estimated source models by task key
-        :param component: a component of the source task
-        """
-        if self.source_models == "estimated":
-            return estimated[component.task_key]
-        try:
-            return make_task_model(component.env_id, component.task)
-        except ValueError as error:
-            raise ValueError(
-                f"{error}. The source task {describe_task(component.env_id, component.task)} differs from the target "
-                f"task {describe_task(target.env_id, target.task)}, so its trajectories need its transition density: "
-                "use source_models='estimated' to fit one model per source task from its own data (and "
-                "model_estimator='gp', 'rkhs' or 'discrete' if the target has no density either), or leave out these "
-                "sources"
-            ) from error
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """
@@ -725,7 +655,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self: SelfMISGPOMDP,
         total_timesteps: int | None = None,
         callback: MaybeCallback = None,
-        log_interval: int | Literal["auto"] | None = "auto",
+        log_interval: LogInterval = "auto",
         tb_log_name: str = "MISGPOMDP",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
@@ -737,8 +667,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
         Unlike the inherited loop, ``train()`` runs before ``dump_logs()``, so each printed block holds that
         iteration's ESS, batch size and weight statistics. Iterations are small (a few episodes), so by default the
-        logs are written :data:`AUTO_LOG_TABLES` (25) times per call, evenly spaced in env steps, and after the last
-        iteration; the statistics are recorded at every iteration either way.
+        logs are written 25 times per call (:class:`~sb3_mistransfer.mis_gpomdp.log_schedule.LogSchedule`), evenly
+        spaced in env steps, and after the last iteration; the statistics are recorded at every iteration either way.
 
         :param total_timesteps: env steps; ``None`` runs :meth:`default_total_timesteps`
         :param callback: SB3 callback(s), called at every env step
@@ -753,15 +683,13 @@ class MISGPOMDP(OnPolicyAlgorithm):
             raise ValueError("set an environment (set_env or load(..., env=...)) before learn()")
         if total_timesteps is None:
             total_timesteps = self.default_total_timesteps()
-        if not (log_interval is None or log_interval == "auto" or (isinstance(log_interval, int) and log_interval >= 1)):
-            raise ValueError(f"log_interval must be 'auto', a positive int or None, got {log_interval!r}")
         iteration = 0
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        schedule = LogSchedule(log_interval, self.num_timesteps, total_timesteps)
         callback.on_training_start(locals(), globals())
         assert self.env is not None
-        start_timesteps, tables = self.num_timesteps, 0
         try:
             while self.num_timesteps < total_timesteps:
                 self._budget_steps = total_timesteps - self.num_timesteps
@@ -770,14 +698,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
                 iteration += 1
                 self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
                 self.train()
-                if log_interval == "auto":
-                    # the table index reached by the progress of this call; always a table after the last iteration
-                    done = (self.num_timesteps - start_timesteps) / max(total_timesteps - start_timesteps, 1)
-                    reached = AUTO_LOG_TABLES if self.num_timesteps >= total_timesteps else int(AUTO_LOG_TABLES * done)
-                    if reached > tables:
-                        tables = reached
-                        self.dump_logs(iteration)
-                elif log_interval is not None and iteration % log_interval == 0:
+                if schedule.due(iteration, self.num_timesteps):
                     self.dump_logs(iteration)
         finally:
             self._budget_steps = None

@@ -125,6 +125,8 @@ def estimate_gradient(
 
 def weights_ess(settings: EstimatorSettings, weights: np.ndarray) -> float:
     """:return: ESS of ``(n, T)`` weights: the minimum over t for per-decision estimators, else of the trajectories."""
+    if not settings.transfer:
+        return float(weights.shape[0])  # on-policy weights are identically 1: the ESS is n exactly
     if settings.per_decision:
         return per_decision_effective_sample_size(weights)
     return effective_sample_size(weights[:, -1])

@@ -462,15 +462,16 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self.estimator_settings, self._require_data(), self.policy.density_family(), self.policy.get_params()
         )
 
-    def _gradient(self, weights: np.ndarray) -> np.ndarray:
-        """The estimator's gradient given the weights of :meth:`_weights` at the current policy."""
-        return estimate_gradient(
-            self.estimator_settings, self._require_data(), weights, self.policy.density_family(), self.policy.get_params()
-        )
+    def _weights_and_gradient(self) -> tuple[np.ndarray, np.ndarray]:
+        """The estimator's weights ``(n, T)`` and gradient at the current policy (the policy is read once)."""
+        settings, buffer = self.estimator_settings, self._require_data()
+        family, theta = self.policy.density_family(), self.policy.get_params()
+        weights = importance_weights(settings, buffer, family, theta)
+        return weights, estimate_gradient(settings, buffer, weights, family, theta)
 
     def estimate_gradient(self) -> np.ndarray:
         """:return: the chosen estimator's gradient of the expected return at the current policy, on the stored data."""
-        return self._gradient(self._weights())
+        return self._weights_and_gradient()[1]
 
     def effective_sample_size(self) -> float:
         """:return: ESS of the estimator's weights on the stored data (minimum over t for per-decision estimators)."""
@@ -596,8 +597,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         check_learning_rate(self.lr_schedule(self._current_progress_remaining), self._current_progress_remaining)
         self._update_learning_rate(self.policy.optimizer)
         buffer = self._require_data()
-        weights = self._weights()
-        gradient = self._gradient(weights)
+        weights, gradient = self._weights_and_gradient()
         if not np.all(np.isfinite(gradient)):
             raise ValueError(f"the {self.estimator} gradient is not finite ({gradient}); check the data and the step size")
         self.last_ess = weights_ess(self.estimator_settings, weights)

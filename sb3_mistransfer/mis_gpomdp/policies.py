@@ -100,6 +100,7 @@ class LinearPolicy(BasePolicy):
         else:
             # A buffer, so that the std stays fixed after save/load (a frozen Parameter would not).
             self.register_buffer("log_std", log_std_tensor)
+        self._cached_family: LinearGaussianFamily | None = None
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -142,8 +143,13 @@ class LinearPolicy(BasePolicy):
         return self.log_std.detach().cpu().numpy().copy()
 
     def density_family(self) -> LinearGaussianFamily:
-        """Density family at the current std (scores include log-std terms when it is learned)."""
-        return LinearGaussianFamily(self.feature_map, self.action_dim, self.get_log_std(), self.learn_log_std)
+        """Density family at the current std (scores include log-std terms when it is learned); built once per std."""
+        log_std = self.get_log_std()
+        cached = self._cached_family
+        if cached is None or not np.array_equal(cached.log_std, log_std):
+            cached = LinearGaussianFamily(self.feature_map, self.action_dim, log_std, self.learn_log_std)
+            self._cached_family = cached
+        return cached
 
     def set_gradient(self, gradient: np.ndarray) -> None:
         """

@@ -1,6 +1,6 @@
 """
 Benchmark: cost of the model estimators on the paper's cart-pole transfer setting (PD-MIS, 5 source tasks x 10
-policies x 10 episodes, SGD 1e-3, n_min 3, ESS_min 20; the variants of sb3_mistransfer.experiments.unknown_dynamics).
+policies x 10 episodes, SGD 1e-3, n_min 3, ESS_min 20; the variants of the cartpole-models scenario).
 
 For each model estimator: construction time (source models, first fit), wall time per iteration, its computations
 (everything but stepping the env: the runs collect different batches) next to the ideal run's (as a ratio), the
@@ -10,7 +10,7 @@ bounded (capped GP, ``n_sim`` simulated trajectories), but the target column cov
 the estimation time grows linearly with the data (a constant time per 1000 trajectories).
 
     python benchmarks/model_estimators.py                       # 40 iterations each, default BLAS threads
-    python benchmarks/model_estimators.py --threads 1 --iterations 20 --variants ideal gp
+    python benchmarks/model_estimators.py --threads 1 --iterations 20 --variants pd-mis-ideal pd-mis-gp
 """
 
 import argparse
@@ -27,8 +27,8 @@ def _parse() -> argparse.Namespace:
     parser.add_argument(
         "--variants",
         nargs="+",
-        default=["ideal", "discrete", "gp", "rkhs", "estimated_sources"],
-        help="cart-pole variants to time (default: ideal discrete gp rkhs estimated_sources)",
+        default=["pd-mis-ideal", "pd-mis-discrete", "pd-mis-gp", "pd-mis-rkhs", "pd-mis-estimated-sources"],
+        help="cart-pole variants of the cartpole-models scenario to time (default: the five of Fig. 2 left)",
     )
     args = parser.parse_args()
     if args.iterations < 4:
@@ -48,7 +48,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from sb3_mistransfer import collect_dataset  # noqa: E402
-from sb3_mistransfer.experiments.unknown_dynamics import ENV_IDS, MINIGOLF_POLICY, SOURCES, make_model, make_sources  # noqa: E402
+from sb3_mistransfer.experiments.scenarios import CARTPOLE_ENV, MINIGOLF_ENV, MINIGOLF_POLICIES, MINIGOLF_POLICY  # noqa: E402
+from sb3_mistransfer.experiments.unknown_dynamics import make_model, make_sources  # noqa: E402
 from sb3_mistransfer.models.base import ModelContext  # noqa: E402
 from sb3_mistransfer.models.gp import GPSettings, fit_gp_model, fit_kernel  # noqa: E402
 
@@ -59,9 +60,13 @@ def gp_timing() -> None:
 
     print("| GP | inputs x outputs | fit (s) | fit with hyper-parameters (s) | predict 100k transitions (s) |")
     print("|---|---|---|---|---|")
-    for env, cap, policy_kwargs in (("cartpole", 250, None), ("minigolf", 1000, MINIGOLF_POLICY)):
-        env_id = ENV_IDS[env]
-        data = collect_dataset(env_id, [{}], SOURCES[env]["policy_params"][4:6], 60, seed=0, policy_kwargs=policy_kwargs)
+    # Two behaviour policies of middling quality per env: cart-pole gains, minigolf's fixed source policies 5 and 6.
+    cartpole_gains = [[0.05, 0.25, 1.5, 0.5], [0.06, 0.3, 1.8, 0.6]]
+    for env, env_id, gains, cap, policy_kwargs in (
+        ("cartpole", CARTPOLE_ENV, cartpole_gains, 250, None),
+        ("minigolf", MINIGOLF_ENV, MINIGOLF_POLICIES[4:6], 1000, MINIGOLF_POLICY),
+    ):
+        data = collect_dataset(env_id, [{}], gains, 60, seed=0, policy_kwargs=policy_kwargs)
         mask = data.mask
         obs, actions, next_obs = data.observations[mask], data.actions[mask], data.next_observations[mask]
         made = gym.make(env_id)
@@ -140,11 +145,11 @@ def main() -> None:
     if ARGS.gp_only:
         return
     start = time.perf_counter()
-    sources = make_sources("cartpole", ARGS.seed)
+    sources = make_sources("cartpole", "pd-mis-ideal", ARGS.seed)  # the sources every transfer variant shares
     print(f"sources: {sources} collected in {time.perf_counter() - start:.1f} s\n")
     results = {variant: time_variant(variant, sources, ARGS.iterations, ARGS.seed) for variant in ARGS.variants}
     quarter = max(1, ARGS.iterations // 4)
-    reference = results.get("ideal")
+    reference = results.get("pd-mis-ideal")
     print(
         "| variant | build (s) | s / iteration | compute s / iteration | compute ratio to ideal "
         "| estimation s / iteration (first, last quarter) | estimation s per 1000 stored trajectories "

@@ -182,6 +182,14 @@ LQR_SOURCE_SETS: dict[str, tuple[tuple[float, float], ...]] = {
 }
 
 
+#: a discrete candidate set (A, B) for the LQG, the target first (the paper's LQG experiments use known models;
+#: these serve the model-estimator tests and docs)
+LQG_CANDIDATES = tuple(
+    {"A": a, "B": b}
+    for a, b in ((1.0, 1.0), (1.5, 1.0), (0.5, 1.0), (1.2, 0.8), (0.8, 1.2), (1.1, 0.9), (0.9, 1.1), (1.5, 0.5))
+)
+
+
 def _fixed_lqr_sources(pairs: Sequence[tuple[float, float]]) -> FixedTasks:
     return FixedTasks(LQG_ENV, tuple({"A": a, "B": b} for a, b in pairs), LQR_GAINS, 20)
 

@@ -11,7 +11,7 @@ from stable_baselines3.common.logger import configure
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.buffer import TrajectoryBuffer
-from sb3_mistransfer.experiments.unknown_dynamics import CARTPOLE_CANDIDATES, LQG_CANDIDATES
+from sb3_mistransfer.experiments.scenarios import CARTPOLE_CANDIDATES, LQG_CANDIDATES
 from sb3_mistransfer.models import DiscreteModelEstimator, make_task_model
 
 LQG, LQR = "mistransfer/LQG1D-v0", "mistransfer/LQR-v0"

@@ -14,14 +14,14 @@ import pytest
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
-from sb3_mistransfer.experiments.unknown_dynamics import LQG_CANDIDATES
+from sb3_mistransfer.experiments.scenarios import LQG_CANDIDATES
 from sb3_mistransfer.models import GPTransitionModel, RKHSModelEstimator
 from sb3_mistransfer.models.ideal import CancellingModelEstimator
 
 LQG, CARTPOLE = "mistransfer/LQG1D-v0", "mistransfer/ContinuousCartPole-v0"
 GP_LQG = {"rho": 3.0, "lengthscales": [5.0, 5.0]}  # the LQG state change is of order 3 over states of order 10
 MODEL_ESTIMATORS: dict[str, tuple[str, dict[str, Any], str]] = {
-    "discrete": ("discrete", {"candidates": LQG_CANDIDATES}, "known"),
+    "discrete": ("discrete", {"candidates": list(LQG_CANDIDATES)}, "known"),
     "gp": ("gp", GP_LQG, "known"),
     "rkhs": ("rkhs", GP_LQG, "known"),
     "gp-estimated-sources": ("gp", GP_LQG, "estimated"),
@@ -112,7 +112,7 @@ def _relative_errors(history: TrajectoryDataset, n_sources: int, batches: int, v
 @pytest.mark.parametrize(
     "variant",
     [
-        ("discrete", {"candidates": LQG_CANDIDATES}, "known"),
+        ("discrete", {"candidates": list(LQG_CANDIDATES)}, "known"),
         ("gp", {**GP_LQG, "max_gp_samples": 2000}, "known"),
         ("rkhs", {**GP_LQG, "max_gp_samples": 2000, "n_sim": 50, "max_points": 1000}, "known"),
         ("gp", {**GP_LQG, "max_gp_samples": 2000}, "estimated"),

@@ -538,28 +538,36 @@ class MISGPOMDP(OnPolicyAlgorithm):
         recorder = EpisodeRecorder(episode_quotas(n_episodes, n_envs), buffer.horizon, buffer.obs_dim, buffer.action_dim)
         callback.on_rollout_start()
         obs = np.asarray(self._last_obs, dtype=np.float64).reshape(n_envs, -1)
+        # Until the batch ends the env state is only in the loop's variables: a batch cut by an exception leaves
+        # ``_mid_episode`` at None, so the next batch starts from a reset.
+        self._mid_episode = None
+        new_obs, dones = self._last_obs, self._last_episode_starts
         while not recorder.complete:
             actions = sample_actions(obs, action_rng)
             # The env sees the clipped action; the buffer keeps the sampled one (its density is over it).
             clipped_actions = np.minimum(np.maximum(actions, low), high)
             new_obs, rewards, dones, infos = env.step(clipped_actions.reshape(step_shape))
             self.num_timesteps += n_envs
-            self._mid_episode = ~np.asarray(dones, dtype=bool)
             callback.update_locals(locals())
             if not callback.on_step():
-                self._last_obs = new_obs  # type: ignore[assignment]
+                self._end_rollout_state(new_obs, dones)
                 return False
             flat_new = np.asarray(new_obs, dtype=np.float64).reshape(n_envs, -1)
             finished_infos = recorder.record(obs, actions, rewards, flat_new, dones, infos)
             if finished_infos:
                 self._update_info_buffer(finished_infos, np.ones(len(finished_infos), dtype=bool))
             obs = flat_new
-            self._last_obs = new_obs  # type: ignore[assignment]
-            self._last_episode_starts = dones
+        self._end_rollout_state(new_obs, dones)
         self._add_batch(recorder)
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
+
+    def _end_rollout_state(self, last_obs: Any, dones: Any) -> None:
+        """Keep where the sub-envs stand after a batch (or a stopped one) for the next call."""
+        self._last_obs = last_obs
+        self._last_episode_starts = dones
+        self._mid_episode = ~np.asarray(dones, dtype=bool)
 
     def _add_batch(self, recorder: EpisodeRecorder) -> None:
         """Store a finished batch as a new target component (and refit an estimated target model)."""

@@ -370,6 +370,32 @@ def test_callback_stopping_mid_batch_then_resuming_starts_fresh_episodes(lqg_sou
     assert np.all(model.trajectory_buffer.lengths[lqg_sources.n_trajectories :] == LQG_T)
 
 
+class RaiseAfter(BaseCallback):
+    """Raises (as a KeyboardInterrupt would) after ``n`` env steps."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = n
+
+    def _on_step(self) -> bool:
+        if self.n_calls >= self.n:
+            raise RuntimeError("interrupted")
+        return True
+
+
+def test_an_exception_mid_batch_then_resuming_starts_fresh_episodes(lqg_sources: TrajectoryDataset) -> None:
+    model = lqg_model(lqg_sources, adaptive_batch=False, batch_episodes=5)
+    model.learn(1, callback=EpisodeTracker(LQG_T))  # one whole batch: the env then stands between episodes
+    with pytest.raises(RuntimeError, match="interrupted"):
+        model.learn(1_000, callback=RaiseAfter(LQG_T + 7), reset_num_timesteps=False)  # 1 episode, then 7 steps
+    assert model._n_updates == 1
+    assert len(model.trajectory_buffer) == lqg_sources.n_trajectories + 5
+    tracker = EpisodeTracker(LQG_T)
+    model.learn(1, callback=tracker, reset_num_timesteps=False)
+    assert tracker.batches == [5]
+    assert np.all(model.trajectory_buffer.lengths[lqg_sources.n_trajectories :] == LQG_T)
+
+
 def test_stored_actions_are_the_unclipped_samples() -> None:
     # theta = -2 on states up to 10 asks for actions up to 20, beyond the action bound 8.
     model = MISGPOMDP(LQG, estimator="PD-MIS", policy_kwargs={"theta_init": [-2.0]}, n_min=4, ess_min=4, seed=0)

@@ -572,7 +572,7 @@ MINIGOLF_SCENARIO = Scenario(
         _gpomdp(10, "paper"),
         _gpomdp(MINIGOLF_N_MIN, "control"),
     ),
-    budget=300,
+    budget=600,  # 300 episodes show only the start of learning (the best linear policy scores about -5)
     seeds=10,
     panels=(
         Panel("batch_return", "return", smooth=0.05),

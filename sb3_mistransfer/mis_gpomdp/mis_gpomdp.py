@@ -541,7 +541,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         # Until the batch ends the env state is only in the loop's variables: a batch cut by an exception leaves
         # ``_mid_episode`` at None, so the next batch starts from a reset.
         self._mid_episode = None
-        new_obs, dones = self._last_obs, self._last_episode_starts
+        new_obs: Any = self._last_obs
+        dones: Any = self._last_episode_starts
         while not recorder.complete:
             actions = sample_actions(obs, action_rng)
             # The env sees the clipped action; the buffer keeps the sampled one (its density is over it).

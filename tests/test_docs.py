@@ -198,7 +198,7 @@ def test_the_skipped_set_stays_small() -> None:
             "README.md: .venv/bin/python -m sb3_mistransfer.experiments.sample_efficiency --seeds 8 --jobs 2",
             "README.md: .venv/bin/python -m sb3_mistransfer.experiments run lqr-transfer         # Fig. 1 left: every "
             "estimator, 40 seeds, ~6 min",
-            "docs/results.md: python -m sb3_mistransfer.experiments list",
+            "docs/results.md: .venv/bin/python -m sb3_mistransfer.experiments list",
             'docs/zoo.md: .venv/bin/pip install -c constraints.txt -e ".[zoo]"',
         ]
     ), "skipped blocks changed:\n" + "\n".join(described)

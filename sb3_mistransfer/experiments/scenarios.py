@@ -396,7 +396,7 @@ LQR_STEP_SIZES_SCENARIO = Scenario(
     sources={"paper": LQR_PAPER_SOURCES},
     variants=_step_size_variants(),
     budget=500,
-    seeds=20,
+    seeds=40,
     panels=(Panel("distance", "final |theta - K*|", log=True),),
     headline="distance",
     higher_is_better=False,

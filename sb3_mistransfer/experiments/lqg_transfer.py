@@ -1,25 +1,57 @@
 """
-Main job: a short PDCV transfer run on the 1-D LQG (the paper's setting), compared with GPOMDP on the same budget.
+Main job: a short PDCV transfer run on the 1-D LQG (the paper's setting, Section 6.1), compared on the same budget
+with GPOMDP as the paper runs it (batches of 10) and with GPOMDP taking as many gradient steps as PDCV (batches of
+``n_min`` = 5, the fair control).
 
     python -m sb3_mistransfer.experiments.lqg_transfer [--episodes 500] [--seed 0] [--estimators PDCV GPOMDP]
 """
 
 import argparse
 import time
+from typing import Any
 
-from sb3_mistransfer.experiments.lqg import optimal_gain, paper_sources, run
+from sb3_mistransfer.experiments.lqg import PAPER_HYPERPARAMETERS, optimal_gain, paper_sources, run
+
+NO_TRANSFER = ("GPOMDP", "REINFORCE")
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every option's default in its help."""
+
+
+def learners(estimators: list[str], control_batch: int) -> list[tuple[str, str, dict[str, Any]]]:
+    """
+    :param estimators: estimator names, each run with the paper's settings
+    :param control_batch: batch of the extra GPOMDP control (0: none)
+    :return: (label, estimator, MISGPOMDP overrides) of every run, in order
+    """
+    runs: list[tuple[str, str, dict[str, Any]]] = []
+    for name in estimators:
+        label = f"{name} (batch 10)" if name.upper() in NO_TRANSFER else name
+        runs.append((label, name, {}))
+    if control_batch > 0:
+        runs.append((f"GPOMDP (batch {control_batch})", "GPOMDP", {"batch_episodes": control_batch}))
+    return runs
 
 
 def main(argv: list[str] | None = None) -> None:
     """
     :param argv: command-line arguments (default: ``sys.argv``)
     """
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=_HelpFormatter)
     parser.add_argument("--episodes", type=int, default=500, help="target episodes per run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--estimators", nargs="+", default=["PDCV", "GPOMDP"])
+    parser.add_argument(
+        "--control-batch",
+        type=int,
+        default=int(PAPER_HYPERPARAMETERS["n_min"]),
+        help="batch of an extra GPOMDP run with as many gradient steps as the MIS learners (0: none)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
+    if args.episodes < 1 or args.control_batch < 0:
+        parser.error("--episodes must be positive and --control-batch non-negative")
 
     k_star = optimal_gain()
     print(f"Target LQG1D (A = B = 1): optimal gain K* = {k_star:.6f}, initial gain theta_0 = -0.1")
@@ -27,17 +59,24 @@ def main(argv: list[str] | None = None) -> None:
     sources = paper_sources(seed=args.seed)
     print(f"Collected sources in {time.perf_counter() - start:.1f} s: {sources}")
     results = []
-    for estimator in args.estimators:
-        print(f"\n{estimator}: learning on {args.episodes} target episodes")
+    for label, estimator, overrides in learners(args.estimators, args.control_batch):
+        print(f"\n{label}: learning on {args.episodes} target episodes")
         start = time.perf_counter()
-        result = run(estimator, args.seed, args.episodes, sources=sources, progress_bar=not args.no_progress)
+        result = run(estimator, args.seed, args.episodes, sources=sources, progress_bar=not args.no_progress, **overrides)
         elapsed = time.perf_counter() - start
-        results.append((estimator, result, elapsed))
-        print(f"{estimator}: theta = {result.info['theta']:.4f}, |theta - K*| = {result.distances[-1]:.4f} ({elapsed:.1f} s)")
-    print("\nResult after", args.episodes, "target episodes:")
-    for estimator, result, elapsed in results:
+        results.append((label, result, elapsed))
+        print(f"{label}: theta = {result.info['theta']:.4f}, |theta - K*| = {result.distances[-1]:.4f} ({elapsed:.1f} s)")
+    print("\nResult after", args.episodes, "target episodes (one seed):")
+    width = max(len(label) for label, _, _ in results)
+    for label, result, elapsed in results:
         iterations = len(result.episodes) - 1
-        print(f"  {estimator:>9}: |theta - K*| = {result.distances[-1]:.4f}   ({iterations} iterations, {elapsed:.1f} s)")
+        print(f"  {label:>{width}}: |theta - K*| = {result.distances[-1]:.4f}   ({iterations} iterations, {elapsed:.1f} s)")
+    if args.control_batch > 0:
+        print(
+            f"\nGPOMDP (batch {args.control_batch}) takes one gradient step per {args.control_batch} episodes, as the "
+            "MIS learners do once their ESS is met: comparing with it separates the effect of the source data from "
+            "that of taking more steps. One seed is one draw; docs/results.md compares 40 seeds (lqr-transfer)."
+        )
 
 
 if __name__ == "__main__":

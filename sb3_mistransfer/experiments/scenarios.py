@@ -583,7 +583,7 @@ MINIGOLF_SCENARIO = Scenario(
     ),
     headline="batch_return",
     higher_is_better=True,
-    seconds_per_seed=88.0,
+    seconds_per_seed=230.0,
 )
 
 SCENARIOS: dict[str, Scenario] = {

@@ -66,6 +66,7 @@ def plot_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: 
     variants = [key for key in variant_order(config) if runs.get(key)]
     colors = dict(zip(variants, _colors(len(variants)), strict=True))
     for axis, panel in zip(axes, panels, strict=True):
+        plotted: list[np.ndarray] = []
         for key in variants:
             meta = config["variants"][key]
             records = runs[key]
@@ -80,6 +81,7 @@ def plot_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: 
             band = t_band(values, grid)
             style = ROLE_STYLES.get(meta["role"], "-")
             axis.plot(grid, band.mean, style, color=colors[key], label=f"{meta['label']} (n={len(records)})", lw=1.4)
+            plotted.append(band.mean)
             if len(records) > 1:
                 axis.fill_between(grid, band.low, band.high, color=colors[key], alpha=0.15, lw=0)
         axis.set_xlabel("target episodes" if panel["x"] == "episodes" else "iteration")
@@ -87,6 +89,8 @@ def plot_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: 
         axis.set_ylabel(panel["ylabel"] + (f"\n(mean of the batches of the last {smooth:g} episodes)" if smooth else ""))
         if panel["log"]:
             axis.set_yscale("log")
+        else:
+            _clip_outliers(axis, plotted)
         axis.grid(alpha=0.3)
     handles, labels = axes[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="outside lower center", ncols=min(3, max(len(labels), 1)), fontsize="small")
@@ -94,6 +98,31 @@ def plot_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: 
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=DPI)
     return path
+
+
+def _clip_outliers(axis: Any, curves: list[np.ndarray], quantile: float = 0.01, reach: float = 5.0) -> None:
+    """
+    Keep a linear panel readable when a few points of the mean curves (a transient of one run) lie far outside the
+    rest: limit the y-axis to the ``quantile`` .. ``1 - quantile`` range of the plotted means (padded) when some
+    plotted value lies more than ``reach`` of those ranges beyond it, and say so on the panel.
+    """
+    values = np.concatenate([c[np.isfinite(c)] for c in curves]) if curves else np.empty(0)
+    if values.size < 10:
+        return
+    low, high = np.quantile(values, [quantile, 1.0 - quantile])
+    span = max(float(high - low), 1e-12)
+    bottom, top = axis.get_ylim()
+    if bottom >= low - reach * span and top <= high + reach * span:
+        return
+    axis.set_ylim(low - 0.1 * span, high + 0.1 * span)
+    axis.text(
+        0.01,
+        0.01,
+        f"y clipped to the {100 * quantile:g}-{100 * (1 - quantile):g}% range of the mean curves",
+        transform=axis.transAxes,
+        fontsize="x-small",
+        alpha=0.7,
+    )
 
 
 def _values(record: RunRecord, column: str, grid: np.ndarray, x: str) -> np.ndarray:

@@ -401,7 +401,7 @@ LQR_STEP_SIZES_SCENARIO = Scenario(
     headline="distance",
     higher_is_better=False,
     kind="step-sizes",
-    seconds_per_seed=164.0,
+    seconds_per_seed=150.0,
 )
 
 # -- Cart-pole (Section 6.2, Appendix D.2) ----------------------------------------------------------------------------

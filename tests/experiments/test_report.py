@@ -126,3 +126,29 @@ def test_page_blocks_are_replaced_in_place(tmp_path: Path) -> None:
     report.name = "absent"
     with pytest.raises(ScenarioError, match="no block <!-- results:absent:start -->"):
         update_page(page, [(report, None)])
+
+
+def test_a_transient_far_outside_the_curves_is_clipped_from_the_axis() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sb3_mistransfer.experiments.plots import _clip_outliers
+
+    grid = np.arange(100.0)
+    steady = -100 + grid / 2
+    spike = steady.copy()
+    spike[20] = -1e25  # one run's transient in the mean
+    for curves, clipped in (([steady], False), ([steady, spike], True)):
+        figure, axis = plt.subplots()
+        for curve in curves:
+            axis.plot(grid, curve)
+        before = axis.get_ylim()
+        _clip_outliers(axis, curves)
+        after = axis.get_ylim()
+        plt.close(figure)
+        if clipped:
+            assert -110 < after[0] < -100 and -55 < after[1] < -45
+        else:
+            assert after == before

@@ -12,7 +12,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import maybe_make_env
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
@@ -537,6 +537,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         buffer = self.trajectory_buffer
         recorder = EpisodeRecorder(episode_quotas(n_episodes, n_envs), buffer.horizon, buffer.obs_dim, buffer.action_dim)
         callback.on_rollout_start()
+        # learn() without a callback wraps None in a ConvertCallback that reads nothing: skip building its locals.
+        calls_back = not (type(callback) is ConvertCallback and callback.callback is None)
         obs = np.asarray(self._last_obs, dtype=np.float64).reshape(n_envs, -1)
         # Until the batch ends the env state is only in the loop's variables: a batch cut by an exception leaves
         # ``_mid_episode`` at None, so the next batch starts from a reset.
@@ -549,10 +551,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
             clipped_actions = np.minimum(np.maximum(actions, low), high)
             new_obs, rewards, dones, infos = env.step(clipped_actions.reshape(step_shape))
             self.num_timesteps += n_envs
-            callback.update_locals(locals())
-            if not callback.on_step():
-                self._end_rollout_state(new_obs, dones)
-                return False
+            if calls_back:
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    self._end_rollout_state(new_obs, dones)
+                    return False
             flat_new = np.asarray(new_obs, dtype=np.float64).reshape(n_envs, -1)
             finished_infos = recorder.record(obs, actions, rewards, flat_new, dones, infos)
             if finished_infos:

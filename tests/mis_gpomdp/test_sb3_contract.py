@@ -837,3 +837,21 @@ def test_short_run_on_minigolf() -> None:
     assert not np.array_equal(theta, [0.5, 1.0, 0.0, 0.0])
     assert model.trajectory_buffer.n_target_components == 2
     assert np.all(np.isfinite(model.estimate_gradient()))
+
+
+class Counter(BaseCallback):
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_runs_with_and_without_a_callback_are_the_same(lqg_sources: TrajectoryDataset) -> None:
+    """learn() without a callback skips building the per-step locals; nothing else may change."""
+    plain = lqg_model(lqg_sources).learn(300)
+    counter = Counter()
+    observed = lqg_model(lqg_sources).learn(300, callback=counter)
+    calls: list[int] = []
+    functional = lqg_model(lqg_sources).learn(300, callback=lambda _locals, _globals: calls.append(1) is None)
+    np.testing.assert_array_equal(plain.get_policy_params(), observed.get_policy_params())
+    np.testing.assert_array_equal(plain.get_policy_params(), functional.get_policy_params())
+    assert counter.n_calls == observed.num_timesteps == plain.num_timesteps
+    assert len(calls) == functional.num_timesteps

@@ -25,9 +25,12 @@ from sb3_mistransfer.estimators.weights import log_balance_weights, mixture_cont
 ESTIMATORS = ("IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV", "GPOMDP", "REINFORCE")
 PER_DECISION_ESTIMATORS = ("PD-IS", "PD-MIS", "PDCV", "GPOMDP")
 TRANSFER_ESTIMATORS = ("IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV")
+#: estimators without transfer: they use the last target batch only
+NO_TRANSFER_ESTIMATORS = ("GPOMDP", "REINFORCE")
 
 __all__ = [
     "ESTIMATORS",
+    "NO_TRANSFER_ESTIMATORS",
     "PER_DECISION_ESTIMATORS",
     "TRANSFER_ESTIMATORS",
     "component_folds",

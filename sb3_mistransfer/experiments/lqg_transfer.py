@@ -10,9 +10,8 @@ import argparse
 import time
 from typing import Any
 
+from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
 from sb3_mistransfer.experiments.lqg import PAPER_HYPERPARAMETERS, optimal_gain, paper_sources, run
-
-NO_TRANSFER = ("GPOMDP", "REINFORCE")
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -27,7 +26,7 @@ def learners(estimators: list[str], control_batch: int) -> list[tuple[str, str, 
     """
     runs: list[tuple[str, str, dict[str, Any]]] = []
     for name in estimators:
-        label = f"{name} (batch 10)" if name.upper() in NO_TRANSFER else name
+        label = f"{name} (batch {PAPER_HYPERPARAMETERS['batch_episodes']})" if name.upper() in NO_TRANSFER_ESTIMATORS else name
         runs.append((label, name, {}))
     if control_batch > 0:
         runs.append((f"GPOMDP (batch {control_batch})", "GPOMDP", {"batch_episodes": control_batch}))

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
 from sb3_mistransfer.experiments.plots import plot_folder, step_size_points
 from sb3_mistransfer.experiments.results import LOG_FILE, RunRecord, load_results, mean_ci, value_at, variant_order
 from sb3_mistransfer.experiments.scenarios import ScenarioError
@@ -87,7 +88,7 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 def _is_baseline(meta: dict[str, Any], any_sources: bool) -> bool:
     if meta["kind"] != "learner":
         return False
-    if str(meta["params"].get("estimator", "")).upper() in ("GPOMDP", "REINFORCE"):
+    if str(meta["params"].get("estimator", "")).upper() in NO_TRANSFER_ESTIMATORS:
         return True
     return any_sources and meta["sources"] is None
 

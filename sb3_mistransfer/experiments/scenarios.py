@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
 from sb3_mistransfer.experiments.sources import FixedTasks, GPOMDPIterates, SampledTasks, SourceRecipe
 
 
@@ -150,7 +151,7 @@ class Scenario:
     def learner_params(self, variant: Variant) -> dict[str, Any]:
         """:return: the variant's resolved MISGPOMDP keyword arguments (estimator included)."""
         params = {**self.learner_defaults, **variant.params, "estimator": variant.estimator}
-        if variant.estimator.upper() in ("GPOMDP", "REINFORCE"):
+        if variant.estimator.upper() in NO_TRANSFER_ESTIMATORS:
             for name in ("n_min", "ess_min", "model_estimator", "model_estimator_kwargs", "source_models"):
                 params.pop(name, None)
             params["adaptive_batch"] = False

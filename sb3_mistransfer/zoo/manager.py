@@ -46,15 +46,13 @@ from stable_baselines3.common.callbacks import ProgressBarCallback
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer.dataset import TrajectoryDataset
-from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.mis_gpomdp import normalize_estimator
 from sb3_mistransfer.zoo.sources import SourcesSpecError, load_sources, parse_kwargs_string, parse_sources
 
 #: rl_zoo3 algorithm names registered by :func:`register`
 ALGO_NAMES = ("mis_gpomdp", "gpomdp")
-#: estimators ``--algo gpomdp`` accepts (they use the last batch only)
-NO_TRANSFER_ESTIMATORS = ("GPOMDP", "REINFORCE")
 #: file name of the trajectories saved next to a trained model
 DATASET_FILE = "trajectories.npz"
 #: prefix of command-line overrides of nested ``sources`` keys (``-params sources.n_tasks:2``)

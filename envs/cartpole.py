@@ -82,6 +82,11 @@ class CartPoleModel(TransitionModel):
             )
 
     @property
+    def deterministic(self) -> bool:
+        """Noise-free steps without the pseudo-likelihood option: no density (``log_prob`` raises)."""
+        return self.noise_std == 0.0 and self.pseudo_likelihood_std is None
+
+    @property
     def stochastic_coordinates(self) -> tuple[int, ...]:
         """
         Observation indices that carry the transition noise: the two velocities. The positions are a deterministic

@@ -111,6 +111,14 @@ class TransitionModel(abc.ABC):
         self.obs_dim = obs_dim
         self.act_dim = act_dim
 
+    @property
+    def deterministic(self) -> bool:
+        """
+        Whether the next state is a function of ``(s, a)`` (a task with ``noise_std=0``): ``log_prob`` is then
+        undefined and :meth:`mean` is the next state (learners weight such transitions with a pseudo-likelihood).
+        """
+        return getattr(self, "noise_std", None) == 0.0
+
     def _check(self, obs: Any, actions: Any, next_obs: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         s = as_batch("obs", obs, self.obs_dim)
         a = as_batch("actions", actions, self.act_dim, s.shape[0])

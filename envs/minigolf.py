@@ -154,6 +154,10 @@ class MinigolfEnv(MisTransferEnv):
     #: noise family for estimated models of this env: ``sqrt(x - x')`` is its mean times ``1 + eps`` (not additive
     #: Gaussian noise on ``x'``); ``sb3_mistransfer`` estimators read it to pick their likelihood
     transition_noise = "minigolf"
+    #: features of a linear policy of this env when the user chooses none: ``[1, s/20, (s/20)^2, (s/20)^3]``, those of
+    #: the authors' code (the paper's text says ``[1, s, ..., s^4]``); without a constant feature a linear policy
+    #: from ``theta = 0`` never putts far enough to hole the ball, so it never sees a better return than -20
+    policy_features: dict[str, Any] = {"features": "polynomial", "degree": 3, "scale": 20.0, "bias": True}  # noqa: RUF012
     transition_model: MinigolfModel
 
     def __init__(

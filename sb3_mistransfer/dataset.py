@@ -24,7 +24,12 @@ import numpy as np
 
 from envs.vec_env import MisTransferVecEnv, batching_problem
 from sb3_mistransfer.common.files import atomic_write
-from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily, density_family
+from sb3_mistransfer.common.linear_gaussian import (
+    LinearGaussianFamily,
+    declared_policy_features,
+    density_family,
+    with_declared_features,
+)
 from sb3_mistransfer.common.tasks import env_identity
 
 FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
@@ -554,7 +559,8 @@ def collect_dataset(
     :param episodes_per_pair: episodes per (task, policy) pair
     :param seed: random seed
     :param policy: behaviour policy class name
-    :param policy_kwargs: its keyword arguments (features, std)
+    :param policy_kwargs: its keyword arguments (features, std); a linear policy without feature arguments uses the
+        env's declared ``policy_features`` when it has them (minigolf), else the observation itself
     :return: the dataset
     """
     if isinstance(tasks, Mapping) or not isinstance(tasks, Sequence) or len(tasks) == 0:
@@ -582,10 +588,11 @@ def collect_dataset(
             if not isinstance(obs_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
                 raise ValueError(f"{env_id} must have Box observation and action spaces")
             obs_dim, action_dim = int(math.prod(obs_space.shape)), int(math.prod(action_space.shape))
-            family = density_family(policy, policy_kwargs, obs_dim, action_dim)
+            kwargs = with_declared_features(policy, policy_kwargs, declared_policy_features(env))
+            family = density_family(policy, kwargs, obs_dim, action_dim)
             if params.shape[1] != family.n_mean_params:
                 raise ValueError(
-                    f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(policy_kwargs or {})} on "
+                    f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(kwargs or {})} on "
                     f"{env_id} has {family.n_mean_params} parameters"
                 )
             # The task identity the learner compares with its target's (env.spec kwargs, then a `task` attribute).

@@ -195,6 +195,7 @@ def test_the_skipped_set_stays_small() -> None:
             'README.md: python3 -m venv .venv && .venv/bin/pip install -c constraints.txt -e ".[test]" && '
             ".venv/bin/python -m pytest",
             'README.md: .venv/bin/pip install -c constraints.txt -e ".[zoo]"',
+            'README.md: .venv/bin/pip install -c constraints.txt -e ".[ray]"',
             "README.md: .venv/bin/python -m sb3_mistransfer.experiments.sample_efficiency --seeds 8 --jobs 2",
             "README.md: .venv/bin/python -m sb3_mistransfer.experiments run lqr-transfer         # Fig. 1 left: every "
             "estimator, 40 seeds, ~6 min",

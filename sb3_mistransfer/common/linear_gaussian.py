@@ -217,7 +217,9 @@ class LinearGaussianFamily:
         return {**self.feature_map.config(), "log_std_init": log_std[0] if len(set(log_std)) == 1 else log_std}
 
 
-_DENSITY_KEYS = {"features", "degree", "scale", "bias", "log_std_init"}
+#: the ``LinearPolicy`` keyword arguments that define its feature map
+FEATURE_KEYS = ("features", "degree", "scale", "bias")
+_DENSITY_KEYS = {*FEATURE_KEYS, "log_std_init"}
 _IGNORED_KEYS = {"learn_log_std", "theta_init", "optimizer_class", "optimizer_kwargs"}
 
 
@@ -249,6 +251,39 @@ def linear_gaussian_family(
     )
     log_std = kwargs.get("log_std_init", PAPER_LOG_STD)
     return LinearGaussianFamily(feature_map, action_dim, np.asarray(log_std, dtype=np.float64), learn_log_std)
+
+
+def declared_policy_features(env: Any) -> Mapping[str, Any] | None:
+    """
+    :param env: a gymnasium env (read through its wrappers) or a VecEnv (its first sub-env)
+    :return: the env's ``policy_features`` declaration, or None
+    """
+    try:
+        if hasattr(env, "get_attr"):  # a VecEnv
+            return env.get_attr("policy_features", indices=[0])[0]
+        return env.get_wrapper_attr("policy_features")
+    except AttributeError:
+        return None
+
+
+def with_declared_features(
+    policy: str, policy_kwargs: Mapping[str, Any] | None, declared: Mapping[str, Any] | None
+) -> dict[str, Any] | None:
+    """
+    An env may declare the features a linear policy of it should use (``policy_features``, e.g. minigolf's
+    ``[1, s/20, (s/20)^2, (s/20)^3]``): they apply when the user's ``policy_kwargs`` choose no feature at all.
+
+    :param policy: policy class name
+    :param policy_kwargs: the user's policy keyword arguments
+    :param declared: the env's ``policy_features`` (``None`` when it declares none)
+    :return: the policy keyword arguments to use
+    """
+    if policy != "LinearPolicy" or not declared or any(key in (policy_kwargs or {}) for key in FEATURE_KEYS):
+        return None if policy_kwargs is None else dict(policy_kwargs)
+    unknown = set(declared) - set(FEATURE_KEYS)
+    if unknown:
+        raise ValueError(f"the env's policy_features has unknown keys {sorted(unknown)}; expected a subset of {FEATURE_KEYS}")
+    return {**dict(declared), **dict(policy_kwargs or {})}
 
 
 # Behaviour-policy classes whose densities the estimators can evaluate, by the name stored in datasets.

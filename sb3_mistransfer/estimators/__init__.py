@@ -12,6 +12,7 @@ from sb3_mistransfer.estimators.ess import (
     effective_sample_size,
     per_decision_defensive_batch_size,
     per_decision_effective_sample_size,
+    task_weight_statistics,
 )
 from sb3_mistransfer.estimators.gradients import (
     gpomdp_gradient,
@@ -48,6 +49,7 @@ __all__ = [
     "per_decision_effective_sample_size",
     "per_decision_gradient",
     "reinforce_gradient",
+    "task_weight_statistics",
     "trajectory_gradient",
     "weights_from_log",
 ]

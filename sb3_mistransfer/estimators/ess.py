@@ -134,3 +134,32 @@ def per_decision_defensive_batch_size(weights: np.ndarray, n_min: int, ess_min: 
     if weights.ndim != 2 or weights.shape[1] == 0:
         raise ValueError(f"per-decision weights must have shape (n, T) with T >= 1, got {weights.shape}")
     return int(_batch_sizes(weights, n_min, ess_min).max())
+
+
+def task_weight_statistics(weights: np.ndarray, task_of_rows: np.ndarray, n_tasks: int) -> tuple[np.ndarray, np.ndarray]:
+    """
+    How much each task's trajectories count in an estimate: the share of the weight mass ``sum_{i in j} w_i /
+    sum_i w_i`` of each task ``j`` and the (Kish) effective sample size of its trajectories,
+    ``(sum_{i in j} w_i)^2 / sum_{i in j} w_i^2`` (the number of equally weighted trajectories of that task worth as
+    much; 0 for a task whose weights are all 0).
+
+    :param weights: trajectory weights ``(n,)``
+    :param task_of_rows: ``(n,)`` task index of each trajectory (``0 .. n_tasks - 1``)
+    :param n_tasks: number of tasks
+    :return: shares ``(n_tasks,)`` (NaN when every weight is 0) and effective sizes ``(n_tasks,)``
+    """
+    weights = _check_weights(weights)
+    task_of_rows = np.asarray(task_of_rows, dtype=np.int64)
+    if weights.ndim != 1 or task_of_rows.shape != weights.shape:
+        raise ValueError(f"weights {weights.shape} and task_of_rows {task_of_rows.shape} must be two (n,) arrays")
+    if task_of_rows.size and (task_of_rows.min() < 0 or task_of_rows.max() >= n_tasks):
+        raise ValueError(f"task indices must lie in [0, {n_tasks}), got {task_of_rows.min()}..{task_of_rows.max()}")
+    # Scaled by the largest weight so that the squares stay finite for weights up to the float64 range.
+    scale = max(1.0, float(weights.max())) if weights.size else 1.0
+    scaled = weights / scale
+    mass = np.bincount(task_of_rows, weights=scaled, minlength=n_tasks)
+    squares = np.bincount(task_of_rows, weights=scaled**2, minlength=n_tasks)
+    total = float(mass.sum())
+    shares = mass / total if total > 0 else np.full(n_tasks, np.nan)
+    ess = np.divide(mass**2, squares, out=np.zeros(n_tasks), where=squares > 0)
+    return shares, ess

@@ -29,7 +29,11 @@ def weights_from_log(log_weights: np.ndarray) -> np.ndarray:
     if np.any(log_weights > 700.0):
         raise ValueError(
             f"importance weight overflow (log-weight {float(np.max(log_weights)):.1f}): the target puts far more "
-            "density on a trajectory than every component that could have generated it"
+            "density on a trajectory than every component that could have generated it. Likely causes: transition "
+            "models of very different widths, e.g. (near-)deterministic dynamics fitted with a noise std near 0 (set "
+            "MISGPOMDP's pseudo_likelihood_std, or a fixed noise_std in model_estimator_kwargs and "
+            "source_model_kwargs); a model estimate far from the data; or a behaviour policy recorded with the wrong "
+            "parameters or std"
         )
     return np.exp(log_weights)
 

@@ -17,7 +17,13 @@ ENV_ID = "mistransfer/LQG1D-v0"
 SOURCE_GAINS = [[-0.1 * k] for k in range(1, 9)]
 THETA_0 = -0.1
 #: paper hyper-parameters (Table 1, LQR transfer): SGD 1e-5, adaptive batch n_min 5, ESS_min 20; GPOMDP batch 10
-PAPER_HYPERPARAMETERS: dict[str, Any] = {"learning_rate": 1e-5, "n_min": 5, "ess_min": 20, "batch_episodes": 10}
+PAPER_HYPERPARAMETERS: dict[str, Any] = {
+    "optimizer": "sgd",
+    "learning_rate": 1e-5,
+    "n_min": 5,
+    "ess_min": 20,
+    "batch_episodes": 10,
+}
 
 
 def sample_source_tasks(n_tasks: int = 5, seed: int = 0) -> list[dict[str, float]]:

@@ -13,6 +13,8 @@ from collections.abc import Callable
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_mistransfer.estimators import task_weight_statistics
+
 PolicyMetrics = Callable[[np.ndarray], dict[str, float]]
 
 
@@ -110,12 +112,11 @@ class IterationRecorder(BaseCallback):
             tasks = buffer.task_of_rows()
         else:  # GPOMDP / REINFORCE: the last target batch only
             tasks = np.zeros(trajectory_weights.shape[0], dtype=np.int64)
-        mass = np.bincount(tasks, weights=trajectory_weights, minlength=self.n_source_tasks + 1)
-        total = float(mass.sum())
-        if total > 0:
-            stats["share_target"] = float(mass[0] / total)
+        shares, _ = task_weight_statistics(trajectory_weights, tasks, max(self.n_source_tasks + 1, int(tasks.max()) + 1))
+        if np.all(np.isfinite(shares)):
+            stats["share_target"] = float(shares[0])
             for j in range(1, self.n_source_tasks + 1):
-                stats[f"share_source_{j}"] = float(mass[j] / total) if j < mass.shape[0] else 0.0
+                stats[f"share_source_{j}"] = float(shares[j])
         return stats
 
     def _close_row(self) -> None:

@@ -10,6 +10,7 @@ from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
 from sb3_mistransfer.common.trajectory_storage import validate_cap
 from sb3_mistransfer.estimators import ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.models import make_model_estimator
+from sb3_mistransfer.models.pseudo_likelihood import check_pseudo_likelihood_std
 from sb3_mistransfer.models.source_models import source_model_settings
 
 if TYPE_CHECKING:
@@ -17,6 +18,8 @@ if TYPE_CHECKING:
     from sb3_mistransfer.mis_gpomdp.mis_gpomdp import MISGPOMDP
 
 OPTIMIZERS: dict[str, type[th.optim.Optimizer]] = {"sgd": th.optim.SGD, "adam": th.optim.Adam}
+#: the optimizer when neither ``optimizer`` nor ``policy_kwargs["optimizer_class"]`` names one
+DEFAULT_OPTIMIZER = "adam"
 CV_FITS = ("crossfit", "insample")
 BASELINES = ("loo", "insample", "none")
 SOURCE_MODELS = ("known", "estimated")
@@ -79,7 +82,7 @@ def _check_learning_rate_argument(learning_rate: Any) -> None:
 def optimizer_class(optimizer: str | None, policy_kwargs: dict[str, Any] | None) -> type[th.optim.Optimizer]:
     """
     The torch optimizer of a run: ``policy_kwargs["optimizer_class"]`` (SB3's way, any torch optimizer) or the
-    ``optimizer`` shortcut (``"sgd"`` when neither is given). Both may be given only if they name the same class.
+    ``optimizer`` shortcut (``"adam"`` when neither is given). Both may be given only if they name the same class.
 
     :param optimizer: ``None``, ``"sgd"`` or ``"adam"`` (case-insensitive)
     :param policy_kwargs: the policy keyword arguments
@@ -89,7 +92,7 @@ def optimizer_class(optimizer: str | None, policy_kwargs: dict[str, Any] | None)
         raise ValueError(f"unknown optimizer {optimizer!r}; expected one of {sorted(OPTIMIZERS)} or None")
     chosen = policy_kwargs.get("optimizer_class") if policy_kwargs else None
     if chosen is None:
-        return OPTIMIZERS[(optimizer or "sgd").lower()]
+        return OPTIMIZERS[(optimizer or DEFAULT_OPTIMIZER).lower()]
     if not (isinstance(chosen, type) and issubclass(chosen, th.optim.Optimizer)):
         raise TypeError(f"policy_kwargs['optimizer_class'] must be a torch.optim.Optimizer subclass, got {chosen!r}")
     if optimizer is not None and chosen is not OPTIMIZERS[optimizer.lower()]:
@@ -185,6 +188,7 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
     make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
     _validate_source_models(model)
+    check_pseudo_likelihood_std(model.pseudo_likelihood_std)
     if not _finite_number(model.gamma) or not 0.0 <= float(model.gamma) <= 1.0:
         raise ValueError(f"gamma must be a number in [0, 1], got {model.gamma!r}")
     if model.horizon is not None:

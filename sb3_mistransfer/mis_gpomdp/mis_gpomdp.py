@@ -21,9 +21,10 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.lean_vec_env import wrap_env
+from sb3_mistransfer.common.linear_gaussian import declared_policy_features, with_declared_features
 from sb3_mistransfer.common.seeding import RunSeeds
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
-from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS, task_weight_statistics
 from sb3_mistransfer.mis_gpomdp.config import (
     check_learning_rate,
     check_sources,
@@ -51,11 +52,15 @@ from sb3_mistransfer.mis_gpomdp.target import (
 from sb3_mistransfer.mis_gpomdp.task_models import ModelChoice, build_task_models
 from sb3_mistransfer.models import ModelEstimator
 from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter, TransitionModel
+from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood, PseudoLikelihoodStd
 
 SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
 
 #: iterations of the minimum batch that ``learn()`` runs when no budget is given
 DEFAULT_ITERATIONS = 100
+#: default step size (with Adam, the default optimizer: a step of about this size per parameter, whatever the gradient's
+#: scale); measured to learn on every shipped env (docs/mis_gpomdp.md, "Defaults"). The paper's SGD steps are in zoo_configs/
+DEFAULT_LEARNING_RATE = 0.03
 #: default cap on the episodes of one adaptive batch (the ESS rule asks for at most ``ceil(ess_min)``)
 DEFAULT_MAX_BATCH_EPISODES = 1000
 
@@ -83,10 +88,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
     :param estimator: "IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV" (transfer), "GPOMDP" or "REINFORCE" (no transfer,
         last batch only); case-insensitive
     :param learning_rate: step size of gradient *ascent* (a finite float >= 0 or an SB3 schedule of the remaining
-        progress, whose value is checked before every step)
-    :param optimizer: shortcut for the torch optimizer: "sgd" or "adam"; ``None`` (default) means "sgd" unless
+        progress, whose value is checked before every step); the default 0.03 suits Adam (the paper's SGD steps,
+        1e-5 on the LQG, are in ``zoo_configs/``)
+    :param optimizer: shortcut for the torch optimizer: "adam" or "sgd"; ``None`` (default) means "adam" unless
         ``policy_kwargs["optimizer_class"]`` names one (SB3's way, any ``torch.optim`` class, with
-        ``policy_kwargs["optimizer_kwargs"]``)
+        ``policy_kwargs["optimizer_kwargs"]``). Adam's steps do not scale with the gradient, so one step size suits
+        envs whose returns differ by orders of magnitude
     :param adaptive_batch: choose the batch size from the ESS (Prop. A.2 with ``n_min``, ``ess_min``); ``None``:
         True for transfer estimators, False for GPOMDP/REINFORCE
     :param n_min: minimum number of episodes per iteration (adaptive mode)
@@ -104,6 +111,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
         "estimated": one GP model per source task fitted from its own data before learning (Remark 4.1)
     :param source_model_kwargs: GP settings of the estimated source models (``GPSettings`` fields;
         ``max_gp_samples`` defaults to 1000), only with ``source_models="estimated"``
+    :param pseudo_likelihood_std: deterministic dynamics (most gymnasium envs): a density ratio of deterministic
+        transitions is 0/0, so where an estimated model fits a noise std under 1 % of the spread of a coordinate's
+        change, or an exact model is deterministic, every model of the run weights that coordinate with a Gaussian
+        pseudo-likelihood ``N(s'; f(s, a), sigma^2)`` (biased but finite weights; one warning says so). ``"auto"``:
+        sigma is 10 % of the std of the coordinate's one-step change in the first data; a number (or one per
+        observation coordinate) sets it; ``None`` turns it off
     :param cv_fit: "crossfit" (coefficients fitted on other folds, unbiased) or "insample" (the authors' choice)
     :param cv_folds: folds of the cross-fit (capped by the smallest component)
     :param cv_groups: mixture control variates per "task" (source tasks, past target batches, current batch),
@@ -137,7 +150,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         env: GymEnv | str | None = None,
         sources: TrajectoryDataset | str | os.PathLike[str] | None = None,
         estimator: str = "PDCV",
-        learning_rate: float | Schedule = 1e-5,
+        learning_rate: float | Schedule = DEFAULT_LEARNING_RATE,
         optimizer: str | None = None,
         adaptive_batch: bool | None = None,
         n_min: int = 5,
@@ -148,6 +161,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         model_estimator_kwargs: dict[str, Any] | None = None,
         source_models: str = "known",
         source_model_kwargs: dict[str, Any] | None = None,
+        pseudo_likelihood_std: PseudoLikelihoodStd = "auto",
         cv_fit: str = "crossfit",
         cv_folds: int = 5,
         cv_groups: str = "task",
@@ -204,6 +218,10 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.model_estimator_kwargs = model_estimator_kwargs
         self.source_models = source_models
         self.source_model_kwargs = source_model_kwargs
+        self.pseudo_likelihood_std = pseudo_likelihood_std
+        #: the run's pseudo-likelihood scale once its dynamics were found deterministic (saved, so a loaded model
+        #: weights its data as the original run did)
+        self.pseudo_likelihood_scale: list[float] | None = None
         self.cv_fit = cv_fit
         self.cv_folds = cv_folds
         self.cv_groups = cv_groups
@@ -231,6 +249,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
         validate_hyperparameters(self)
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
+        if self.env is not None:
+            # Kept in policy_kwargs, so that save/load (even without an env) rebuilds the same policy.
+            self.policy_kwargs = (
+                with_declared_features(self.policy_class.__name__, self.policy_kwargs, declared_policy_features(self.env))
+                or {}
+            )
         policy_kwargs = dict(self.policy_kwargs or {})
         policy_kwargs["optimizer_class"] = optimizer_class(self.optimizer, self.policy_kwargs)
         self.policy = self.policy_class(  # type: ignore[assignment]
@@ -305,7 +329,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
         return [sources]
 
     def _model_context(
-        self, target: TargetTask, gamma: float, stream: str, source_tasks: SourceTasksGetter | None = None
+        self,
+        target: TargetTask,
+        gamma: float,
+        stream: str,
+        source_tasks: SourceTasksGetter | None = None,
+        pseudo_likelihood: PseudoLikelihood | None = None,
     ) -> ModelContext:
         """What the model estimators may know about the target, with their own random stream."""
 
@@ -326,13 +355,19 @@ class MISGPOMDP(OnPolicyAlgorithm):
             is_terminal=target.is_terminal,
             policy=current_policy,
             source_tasks=source_tasks,
+            pseudo_likelihood=pseudo_likelihood,
         )
 
     @property
     def model_choice(self) -> ModelChoice:
         """The configured densities: target-model estimator and source models."""
         return ModelChoice(
-            self.is_transfer, self.model_estimator, self.model_estimator_kwargs, self.source_models, self.source_model_kwargs
+            self.is_transfer,
+            self.model_estimator,
+            self.model_estimator_kwargs,
+            self.source_models,
+            self.source_model_kwargs,
+            self.pseudo_likelihood_std,
         )
 
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
@@ -341,7 +376,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         check_vec_normalize(self.env)
         target = describe_target(self.env, self.horizon)
         gamma = float(target.gamma) if self._gamma_from_env and target.gamma is not None else float(self.gamma)
-        models = build_task_models(self.model_choice, target, datasets, partial(self._model_context, target, gamma))
+        models = build_task_models(
+            self.model_choice, target, datasets, partial(self._model_context, target, gamma), self._pseudo_likelihood(target)
+        )
         estimator = models.estimator
         buffer = self._new_buffer(target, estimator, gamma, models.resolve)
         for dataset in datasets:
@@ -360,8 +397,22 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.gamma = gamma
         self._target = target
         self._estimated_source_models = models.estimated_sources
+        self._refit_sources_on_detection = models.fitted_before_detection
         self.target_model_estimator = estimator
         self.trajectory_buffer = buffer
+        self._after_model_update()
+
+    def _pseudo_likelihood(self, target: TargetTask) -> PseudoLikelihood:
+        """
+        The run's treatment of deterministic transitions, for a new buffer: once they were detected, every rebuild
+        (and a loaded model) keeps the scale, recorded in :attr:`pseudo_likelihood_scale`.
+        """
+        obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
+        pseudo = PseudoLikelihood(self.pseudo_likelihood_std, obs_dim, target.env_id)
+        if pseudo.enabled and self.pseudo_likelihood_scale is not None:
+            pseudo.restore(np.asarray(self.pseudo_likelihood_scale, dtype=np.float64))
+        self._pseudo = pseudo
+        return pseudo
 
     def _new_buffer(
         self,
@@ -599,6 +650,20 @@ class MISGPOMDP(OnPolicyAlgorithm):
         estimator = self.target_model_estimator
         if estimator is not None and not estimator.fixed and estimator.update(buffer):
             buffer.set_target_model(estimator)
+        self._after_model_update()
+
+    def _after_model_update(self) -> None:
+        """
+        Keep the pseudo-likelihood scale (saved with the model), and when the target model was the first to find the
+        dynamics deterministic, refit the estimated source models with it: every model of a run must use it.
+        """
+        pseudo = self._pseudo
+        if not pseudo.active:
+            return
+        assert pseudo.scale is not None
+        self.pseudo_likelihood_scale = [float(v) for v in pseudo.scale]
+        if self._refit_sources_on_detection:
+            self._build_buffer([self.dataset()])
 
     # -- training -----------------------------------------------------------------------------------------------
 
@@ -630,6 +695,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.logger.record("train/grad_norm", float(np.linalg.norm(gradient)))
         self.logger.record("train/n_trajectories", len(buffer))
         self.logger.record("train/n_components", buffer.n_components)
+        if self.is_transfer:
+            self._record_task_statistics(trajectory_weights, buffer)
         if buffer.capped:
             self.logger.record("train/n_evicted", buffer.n_evicted_trajectories)
             self.logger.record("train/n_evicted_components", buffer.n_evicted_components)
@@ -642,6 +709,18 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if self.target_model_estimator is not None:
             for name, value in self.target_model_estimator.diagnostics().items():
                 self.logger.record(f"train/model_{name}", value)
+
+    def _record_task_statistics(self, trajectory_weights: np.ndarray, buffer: TrajectoryBuffer) -> None:
+        """
+        Log each task's share of the weight mass and the effective number of its trajectories
+        (``train/share_target``, ``train/ess_target``, ``train/share_source_<j>``, ``train/ess_source_<j>``; source
+        task ``j`` is ``trajectory_buffer.tasks[j]``, in order of appearance): which sources the estimate uses.
+        """
+        shares, sizes = task_weight_statistics(trajectory_weights, buffer.task_of_rows(), len(buffer.tasks))
+        for j, (share, size) in enumerate(zip(shares, sizes, strict=True)):
+            name = "target" if j == 0 else f"source_{j}"
+            self.logger.record(f"train/share_{name}", float(share))
+            self.logger.record(f"train/ess_{name}", float(size))
 
     def default_total_timesteps(self) -> int:
         """:return: the budget of ``learn()`` without arguments: 100 iterations of the minimum batch size."""
@@ -731,6 +810,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "_budget_steps",
             "last_weights",
             "_estimated_source_models",
+            "_pseudo",
         ]
 
 

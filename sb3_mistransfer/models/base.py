@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 from gymnasium import spaces
 
+from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood
+
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
     from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
@@ -59,6 +61,8 @@ class ModelContext:
     :param policy: returns the learner's current policy (density family and parameters)
     :param source_tasks: returns the source tasks of the data the learner starts with and their (exact or
         estimated) models, in order of appearance; resolved on demand (e.g. discrete candidates ``"sources"``)
+    :param pseudo_likelihood: the run's treatment of (near-)deterministic transitions, shared by all its models
+        (``None``: off); see :mod:`sb3_mistransfer.models.pseudo_likelihood`
     """
 
     env_id: str
@@ -74,6 +78,7 @@ class ModelContext:
     is_terminal: TerminalFn | None = None
     policy: PolicyGetter | None = None
     source_tasks: SourceTasksGetter | None = None
+    pseudo_likelihood: PseudoLikelihood | None = None
 
     @property
     def obs_dim(self) -> int:

@@ -27,6 +27,7 @@ from scipy.special import logsumexp
 
 from sb3_mistransfer.common.tasks import describe_task
 from sb3_mistransfer.models.base import ModelContext, ModelEstimator, TransitionModel
+from sb3_mistransfer.models.pseudo_likelihood import density_of, is_deterministic
 from sb3_mistransfer.models.simulation import (
     Behaviour,
     behaviour_prefix_log_density,
@@ -115,7 +116,7 @@ class DiscreteModelEstimator(ModelEstimator):
             else:
                 model, label = candidate, f"{type(candidate).__name__} #{k}"
             self._check_model(context, k, label, model)
-            models.append(model)
+            models.append(density_of(model, context.pseudo_likelihood, f"discrete candidate {label}"))
             labels.append(label)
         self._set_candidates(models, labels, self._prior)
 
@@ -152,7 +153,10 @@ class DiscreteModelEstimator(ModelEstimator):
         actions = np.zeros((2, context.action_dim))
         try:
             next_obs = np.asarray(model.sample(obs, actions, context.rng), dtype=np.float64)  # type: ignore[attr-defined]
-            values = np.asarray(model.log_prob(obs, actions, next_obs))
+            if is_deterministic(model):  # no log_prob: its pseudo-likelihood needs the mean
+                values = np.zeros(2) if np.shape(model.mean(obs, actions)) == obs.shape else np.zeros(0)  # type: ignore[attr-defined]
+            else:
+                values = np.asarray(model.log_prob(obs, actions, next_obs))
         except Exception as error:
             raise ValueError(
                 f"candidates[{k}] {label}: does not accept observations of shape (N, {context.obs_dim}) and actions of "

@@ -102,6 +102,7 @@ class GPSettings:
             context.observation_space,
             context.action_space,
             context.stochastic_coordinates if coordinates is None else tuple(coordinates),
+            context.pseudo_likelihood,
         )
         return likelihood
 
@@ -196,9 +197,11 @@ def fit_gp_model(
     settings: GPSettings,
     context: ModelContext,
     kernel: list[KernelParameters] | None = None,
+    what: str = "an estimated model",
 ) -> GPTransitionModel:
     """
-    Fit a GP transition model (kernel hyper-parameters kept; noise fitted unless fixed).
+    Fit a GP transition model (kernel hyper-parameters kept; noise fitted unless fixed, and replaced by the run's
+    pseudo-likelihood scale where the transitions are (near-)deterministic).
 
     :param obs: ``(n, obs_dim)`` states
     :param actions: ``(n, action_dim)`` unclipped actions
@@ -207,6 +210,7 @@ def fit_gp_model(
     :param settings: GP settings
     :param context: the target context (action bounds)
     :param kernel: kernel hyper-parameters per output (default: the settings' ``rho`` and ``lengthscales``)
+    :param what: how a warning names this model
     :return: the fitted model
     """
     likelihood = likelihood.copy()
@@ -221,6 +225,7 @@ def fit_gp_model(
     gp.fit(x, outputs, kernel)
     k = likelihood.n_modelled
     likelihood.fit_noise(y, gp.loo_mean[:, :k], gp.noise_variances[:k])
+    likelihood.use_pseudo_likelihood(np.asarray(obs, dtype=np.float64), np.asarray(next_obs, dtype=np.float64), what)
     model.gp = gp
     return model
 
@@ -324,7 +329,9 @@ class GPModelEstimator(ModelEstimator):
         recent = slice(max(0, seen - int(self.settings.max_gp_samples)), seen)
         train: Transitions = (obs[recent], actions[recent], next_obs[recent])
         self._update_kernel(buffer, train, seen)
-        self.plugin = fit_gp_model(*train, self.likelihood, self.settings, self.context, self._kernel)
+        self.plugin = fit_gp_model(
+            *train, self.likelihood, self.settings, self.context, self._kernel, what="the estimated target model"
+        )
         self._seen = seen
         self.fit_seconds = time.perf_counter() - start
         return True

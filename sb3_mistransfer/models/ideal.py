@@ -7,10 +7,14 @@ import numpy as np
 
 from sb3_mistransfer.common.tasks import describe_task
 from sb3_mistransfer.models.base import ModelContext, ModelEstimator
+from sb3_mistransfer.models.pseudo_likelihood import density_of
 
 
 class IdealModelEstimator(ModelEstimator):
-    """Uses the exact target model (the paper's "ideal" curves); it never changes, so no cache is recomputed."""
+    """
+    Uses the exact target model (the paper's "ideal" curves); it never changes, so no cache is recomputed. A
+    deterministic exact model is weighted with the run's pseudo-likelihood around its mean.
+    """
 
     fixed = True
 
@@ -18,7 +22,7 @@ class IdealModelEstimator(ModelEstimator):
         super().setup(context)
         if context.target_model is None:
             raise ValueError(ideal_unavailable_message(context.env_id, context.task))
-        self.model = context.target_model
+        self.model = density_of(context.target_model, context.pseudo_likelihood, "the exact target model")
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         return np.asarray(self.model.log_prob(obs, actions, next_obs), dtype=np.float64)

@@ -33,6 +33,7 @@ from gymnasium import spaces
 from scipy.special import log_ndtr
 
 from sb3_mistransfer.models.base import TransitionModel
+from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood
 
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 # An observation within this relative distance of a finite bound is the clipped outcome (as in the exact models).
@@ -61,15 +62,22 @@ class Likelihood(ABC):
         self.fixed_noise_std = None if noise_std is None else np.atleast_1d(np.asarray(noise_std, dtype=np.float64))
         self.noise_std: np.ndarray = np.ones(0)
         self.obs_dim = 0
+        self.pseudo_likelihood: PseudoLikelihood | None = None
 
     def bind(
-        self, observation_space: spaces.Box, action_space: spaces.Box, stochastic_coordinates: tuple[int, ...] | None
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        stochastic_coordinates: tuple[int, ...] | None,
+        pseudo_likelihood: PseudoLikelihood | None = None,
     ) -> None:
         """
         :param observation_space: the env family's flat Box observation space
         :param action_space: its Box action space (the dynamics see actions clipped to it)
         :param stochastic_coordinates: indices carrying the noise (``None``: all)
+        :param pseudo_likelihood: the run's setting for (near-)deterministic transitions (``None``: off)
         """
+        self.pseudo_likelihood = pseudo_likelihood
         self.obs_dim = int(np.prod(observation_space.shape))
         self.action_low = np.asarray(action_space.low, dtype=np.float64).reshape(-1)
         self.action_high = np.asarray(action_space.high, dtype=np.float64).reshape(-1)
@@ -133,6 +141,17 @@ class Likelihood(ABC):
         :param regression_noise_var: ``(k,)`` the regression's own (marginal-likelihood) noise variance of ``y``
         """
 
+    def use_pseudo_likelihood(self, obs: np.ndarray, next_obs: np.ndarray, what: str) -> None:  # noqa: B027
+        """
+        After :meth:`fit_noise`: where the fitted noise says the transitions are (near-)deterministic, use the run's
+        pseudo-likelihood scale instead (:mod:`sb3_mistransfer.models.pseudo_likelihood`). Families whose noise
+        cannot vanish keep their fitted noise.
+
+        :param obs: ``(n, obs_dim)`` training states
+        :param next_obs: ``(n, obs_dim)`` their next states
+        :param what: the model, for the warning
+        """
+
     @abstractmethod
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, mean: np.ndarray) -> np.ndarray:
         """``(N,)`` log-density of ``next_obs`` given the predicted mean ``(N, k)`` of ``y``."""
@@ -178,6 +197,19 @@ class GaussianLikelihood(Likelihood):
     def fit_noise(self, y: np.ndarray, loo_mean: np.ndarray, regression_noise_var: np.ndarray) -> None:
         if not self.noise_is_fixed:
             self.noise_std = np.sqrt(np.asarray(regression_noise_var, dtype=np.float64))
+
+    def use_pseudo_likelihood(self, obs: np.ndarray, next_obs: np.ndarray, what: str) -> None:
+        pseudo = self.pseudo_likelihood
+        if pseudo is None or self.noise_is_fixed:
+            return
+        if not pseudo.active:
+            changes = next_obs[:, self.coordinates] - obs[:, self.coordinates]
+            flagged = pseudo.near_deterministic(self.noise_std, changes)
+            if not flagged.any():
+                return
+            pseudo.activate(obs, next_obs, what, self.coordinates[flagged].tolist(), self.noise_std[flagged])
+        assert pseudo.scale is not None
+        self.noise_std = np.maximum(self.noise_std, pseudo.scale[self.coordinates])
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, mean: np.ndarray) -> np.ndarray:
         mu = self._offset(obs) + mean

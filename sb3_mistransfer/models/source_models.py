@@ -81,7 +81,9 @@ def fit_source_models(
         pick = random_subset(obs.shape[0], int(settings.max_gp_samples), context.rng)
         data = (obs[pick], actions[pick], next_obs[pick])
         kernel = fit_kernel(*data, likelihood, settings, context) if settings.fit_hyperparameters else None
-        models[key] = fit_gp_model(*data, likelihood, settings, context, kernel)
+        models[key] = fit_gp_model(
+            *data, likelihood, settings, context, kernel, what=f"the estimated model of source task {key}"
+        )
     return models
 
 

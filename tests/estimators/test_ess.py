@@ -11,6 +11,7 @@ from sb3_mistransfer.estimators import (
     effective_sample_size,
     per_decision_defensive_batch_size,
     per_decision_effective_sample_size,
+    task_weight_statistics,
 )
 
 
@@ -184,3 +185,19 @@ def test_bad_batch_parameters_raise(n_min: float, ess_min: float, match: str) ->
         defensive_batch_size(np.ones(3), n_min, ess_min)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=match):
         per_decision_defensive_batch_size(np.ones((3, 2)), n_min, ess_min)  # type: ignore[arg-type]
+
+
+def test_task_weight_statistics_by_hand() -> None:
+    weights = np.array([2.0, 0.0, 1.0, 3.0, 0.5, 0.0])
+    tasks = np.array([0, 1, 0, 2, 2, 1])
+    shares, sizes = task_weight_statistics(weights, tasks, 4)
+    np.testing.assert_allclose(shares, [3.0 / 6.5, 0.0, 3.5 / 6.5, 0.0], rtol=1e-15)
+    # (sum w)^2 / sum w^2 per task: (2 + 1)^2 / 5, nothing, 3.5^2 / 9.25, an absent task
+    np.testing.assert_allclose(sizes, [9.0 / 5.0, 0.0, 12.25 / 9.25, 0.0], rtol=1e-15)
+    # Equal weights: the effective size is the count; huge weights stay finite.
+    _, equal = task_weight_statistics(np.full(5, 1e300), np.zeros(5, dtype=int), 1)
+    assert equal[0] == pytest.approx(5.0, rel=1e-12)
+    shares, _ = task_weight_statistics(np.zeros(3), np.array([0, 1, 1]), 2)
+    assert np.all(np.isnan(shares))
+    with pytest.raises(ValueError, match="task indices"):
+        task_weight_statistics(weights, tasks, 2)

@@ -22,7 +22,9 @@ from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
 LQG = "mistransfer/LQG1D-v0"
 CARTPOLE = "mistransfer/ContinuousCartPole-v0"
 ESTIMATORS = ("IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV", "GPOMDP", "REINFORCE")
-SETTINGS: dict[str, Any] = {"estimator": "PDCV", "learning_rate": 1e-4, "n_min": 3, "ess_min": 8, "seed": 3}
+SETTINGS: dict[str, Any] = {
+    "estimator": "PDCV", "optimizer": "sgd", "learning_rate": 1e-4, "n_min": 3, "ess_min": 8, "seed": 3,
+}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +146,10 @@ def test_the_cap_is_saved_and_loaded(tmp_path: Path, sources: TrajectoryDataset)
 
 
 def test_eviction_is_logged(tmp_path: Path, sources: TrajectoryDataset) -> None:
-    model = MISGPOMDP("LinearPolicy", LQG, sources=sources, estimator="PDCV", n_min=3, ess_min=8, seed=0, max_components=7)
+    paper_steps = {"optimizer": "sgd", "learning_rate": 1e-5}  # batches of n_min = 3 at these settings
+    model = MISGPOMDP(
+        "LinearPolicy", LQG, sources=sources, estimator="PDCV", n_min=3, ess_min=8, seed=0, max_components=7, **paper_steps
+    )
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(total_timesteps=5 * 3 * 20)
     with open(tmp_path / "progress.csv", newline="") as handle:
@@ -154,7 +159,7 @@ def test_eviction_is_logged(tmp_path: Path, sources: TrajectoryDataset) -> None:
     trajectories = [int(float(row["train/n_evicted"])) for row in rows]
     assert trajectories[-1] == model.trajectory_buffer.n_evicted_trajectories > 0
     assert all(int(float(row["train/n_components"])) == 7 for row in rows)
-    plain = MISGPOMDP("LinearPolicy", LQG, sources=sources, n_min=3, ess_min=8, seed=0)
+    plain = MISGPOMDP("LinearPolicy", LQG, sources=sources, n_min=3, ess_min=8, seed=0, **paper_steps)
     plain.set_logger(configure(str(tmp_path / "plain"), ["csv"]))
     plain.learn(total_timesteps=3 * 20)
     with open(tmp_path / "plain" / "progress.csv", newline="") as handle:

@@ -17,6 +17,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import MISGPOMDP, Component, TrajectoryDataset, collect_dataset
+from sb3_mistransfer.models.pseudo_likelihood import DeterministicDynamicsWarning
 
 LQG = "mistransfer/LQG1D-v0"
 CARTPOLE = "mistransfer/ContinuousCartPole-v0"
@@ -284,7 +285,10 @@ def test_source_task_without_a_density(cartpole_sources: TrajectoryDataset) -> N
     tampered = cartpole_sources.copy()
     task = {**tampered.components[0].task, "noise_std": 0.0}
     tampered.components[0] = dataclasses.replace(tampered.components[0], task=task)
-    with pytest.raises(ValueError, match=r"deterministic"):
+    with pytest.raises(ValueError, match=r"deterministic.*pseudo_likelihood_std"):
+        MISGPOMDP(CARTPOLE, sources=tampered, pseudo_likelihood_std=None)
+    # By default its transitions are weighted with the pseudo-likelihood, and the run says so.
+    with pytest.warns(DeterministicDynamicsWarning, match="exact model of source task"):
         MISGPOMDP(CARTPOLE, sources=tampered)
 
 

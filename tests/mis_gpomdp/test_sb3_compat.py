@@ -206,11 +206,13 @@ def test_the_optimizer_shortcut_is_the_same_as_policy_kwargs() -> None:
         model = MISGPOMDP(LQG, estimator="GPOMDP", batch_episodes=4, learning_rate=1e-2, seed=3, **kwargs)
         return model.learn(3 * 4 * LQG_T).get_policy_params()
 
-    adam = run(optimizer="adam")
+    adam = run()  # neither: Adam
+    np.testing.assert_array_equal(run(optimizer="adam"), adam)
     np.testing.assert_array_equal(run(policy_kwargs={"optimizer_class": th.optim.Adam}), adam)
     np.testing.assert_array_equal(run(optimizer="Adam", policy_kwargs={"optimizer_class": th.optim.Adam}), adam)
-    sgd = run()  # neither: SGD
-    np.testing.assert_array_equal(run(optimizer="sgd", policy_kwargs={"optimizer_class": th.optim.SGD}), sgd)
+    sgd = run(optimizer="sgd")
+    np.testing.assert_array_equal(run(optimizer="SGD", policy_kwargs={"optimizer_class": th.optim.SGD}), sgd)
+    np.testing.assert_array_equal(run(policy_kwargs={"optimizer_class": th.optim.SGD}), sgd)
     assert not np.array_equal(adam, sgd)
 
 

@@ -855,3 +855,19 @@ def test_runs_with_and_without_a_callback_are_the_same(lqg_sources: TrajectoryDa
     np.testing.assert_array_equal(plain.get_policy_params(), functional.get_policy_params())
     assert counter.n_calls == observed.num_timesteps == plain.num_timesteps
     assert len(calls) == functional.num_timesteps
+
+
+def test_each_task_share_and_effective_size_are_logged(tmp_path: Path, lqg_sources: TrajectoryDataset) -> None:
+    model = lqg_model(lqg_sources, learning_rate=1e-4)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(300, log_interval=1)
+    with open(tmp_path / "progress.csv", newline="") as handle:
+        last = list(csv.DictReader(handle))[-1]
+    buffer = model.trajectory_buffer
+    weights = model.last_weights[:, -1]
+    tasks = buffer.task_of_rows()
+    assert len(buffer.tasks) == 3  # the target and the two source tasks of lqg_sources
+    for j, name in enumerate(["target", "source_1", "source_2"]):
+        mine = weights[tasks == j]
+        assert float(last[f"train/share_{name}"]) == pytest.approx(mine.sum() / weights.sum(), rel=1e-9)
+        assert float(last[f"train/ess_{name}"]) == pytest.approx(mine.sum() ** 2 / np.sum(mine**2), rel=1e-9)

@@ -283,7 +283,7 @@ class TrajectoryBuffer(TrajectoryStorage):
 
     def log_target(self, family: LinearGaussianFamily, params: np.ndarray) -> np.ndarray:
         """``(N, T)`` prefix log-density under the target policy ``params`` and the target model."""
-        prefix, _ = self.policy_cache.evaluate(family, params)
+        prefix = self.policy_cache.prefix(family, params)
         return prefix + self._require_mixture().target_model_prefix()
 
     def log_mis_weights(self, family: LinearGaussianFamily, params: np.ndarray) -> np.ndarray:
@@ -300,7 +300,7 @@ class TrajectoryBuffer(TrajectoryStorage):
 
     def cumulative_scores(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
         """``(n, T, d)`` prefix sums of the score at ``params`` (frozen after each episode's end) of ``rows``."""
-        return self.policy_cache.evaluate(family, params, rows)[1]
+        return self.policy_cache.scores(family, params, rows)
 
     def control_variates(self) -> tuple[np.ndarray, np.ndarray]:
         """

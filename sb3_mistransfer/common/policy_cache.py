@@ -1,15 +1,60 @@
 """Quantities of the stored trajectories at the *current* policy parameters, computed once per (parameters, rows)."""
 
+from collections.abc import Callable
+
 import numpy as np
 
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
 from sb3_mistransfer.common.mixture_cache import policy_prefix
 from sb3_mistransfer.common.trajectory_storage import TrajectoryStorage
 
+#: ``(family, params, rows) -> (n, T, ...)`` array of the stored rows ``rows``
+RowQuantity = Callable[[LinearGaussianFamily, np.ndarray, slice], np.ndarray]
+
+
+class _RowCache:
+    """
+    One quantity ``(n, T, ...)`` of a contiguous row range at one signature: rows appended after a query are
+    evaluated incrementally at the same signature; an eviction compacts the cached rows; any other change (another
+    signature, another start, fewer rows) recomputes.
+    """
+
+    def __init__(self, compute: RowQuantity) -> None:
+        self.compute = compute
+        self.key: str | None = None
+        self.start = 0
+        self.stop = 0
+        self.values: np.ndarray | None = None
+
+    @property
+    def nbytes(self) -> int:
+        return 0 if self.values is None else int(self.values.nbytes)
+
+    def get(self, key: str, family: LinearGaussianFamily, params: np.ndarray, start: int, stop: int) -> np.ndarray:
+        if key != self.key or start != self.start or stop < self.stop or self.values is None:
+            self.key, self.start, self.stop, self.values = key, start, start, None
+        if stop > self.stop or self.values is None:
+            new = self.compute(family, params, slice(self.stop, stop))
+            self.values = new if self.values is None else np.concatenate([self.values, new])
+            self.stop = stop
+        return self.values[: stop - start]
+
+    def evict(self, keep: np.ndarray) -> None:
+        if self.key is None or self.values is None:
+            return
+        if self.stop > keep.shape[0]:
+            self.key = None
+            return
+        kept = keep[self.start : self.stop]
+        self.values = self.values[kept]
+        self.start = int(np.count_nonzero(keep[: self.start]))
+        self.stop = self.start + int(np.count_nonzero(kept))
+
 
 class CurrentPolicyCache:
     """
-    Policy prefix log-density ``(n, T)`` and cumulative scores ``(n, T, d)`` of a row range at given parameters.
+    Policy prefix log-density ``(n, T)`` and cumulative scores ``(n, T, d)`` of a row range at given parameters,
+    each computed when first asked for (importance weights at a candidate policy need the prefix only).
 
     Rows appended after a query are evaluated incrementally at the same parameters; an eviction compacts the
     cached rows (:meth:`evict`, called by the buffer); any other change (new parameters, another row range)
@@ -20,18 +65,15 @@ class CurrentPolicyCache:
 
     def __init__(self, storage: TrajectoryStorage) -> None:
         self.storage = storage
-        self._key: str | None = None
-        self._start = 0
-        self._stop = 0
-        self._prefix = np.zeros((0, storage.horizon))
-        self._scores = np.zeros((0, storage.horizon, 0))
+        self._prefix = _RowCache(self._compute_prefix)
+        self._scores = _RowCache(self._compute_scores)
 
     def clear(self) -> None:
-        self._key = None
+        self._prefix.key = self._scores.key = None
 
     @property
     def nbytes(self) -> int:
-        return int(self._prefix.nbytes + self._scores.nbytes)
+        return self._prefix.nbytes + self._scores.nbytes
 
     def evict(self, keep: np.ndarray) -> None:
         """
@@ -42,16 +84,8 @@ class CurrentPolicyCache:
 
         :param keep: ``(N_old,)`` mask of the rows the storage kept
         """
-        if self._key is None:
-            return
-        if self._stop > keep.shape[0]:
-            self.clear()
-            return
-        kept = keep[self._start : self._stop]
-        self._prefix = self._prefix[kept]
-        self._scores = self._scores[kept]
-        self._start = int(np.count_nonzero(keep[: self._start]))
-        self._stop = self._start + int(np.count_nonzero(kept))
+        self._prefix.evict(keep)
+        self._scores.evict(keep)
 
     @staticmethod
     def _signature(family: LinearGaussianFamily, params: np.ndarray) -> str:
@@ -65,28 +99,40 @@ class CurrentPolicyCache:
             )
         )
 
-    def evaluate(
-        self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _compute_prefix(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice) -> np.ndarray:
+        storage = self.storage
+        return policy_prefix(family, params, storage.observations[rows], storage.actions[rows], storage.mask[rows])
+
+    def _compute_scores(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice) -> np.ndarray:
+        storage = self.storage
+        obs, act, mask = storage.observations[rows], storage.actions[rows], storage.mask[rows]
+        scores = np.zeros((*mask.shape, family.n_params))
+        scores[mask] = family.score(params, obs[mask], act[mask])
+        return np.cumsum(scores, axis=1)
+
+    def _range(self, rows: slice | None) -> tuple[int, int]:
+        return (0, self.storage.n) if rows is None else (rows.start or 0, rows.stop)
+
+    def prefix(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
         """
         :param family: density family of the current policy
         :param params: its flat mean parameters
         :param rows: a contiguous row range (default: every stored trajectory)
-        :return: prefix log-density ``(n, T)`` and cumulative scores ``(n, T, d)`` (frozen after each episode's end)
+        :return: prefix log-density ``(n, T)`` of the policy part
         """
-        start, stop = (0, self.storage.n) if rows is None else (rows.start or 0, rows.stop)
-        key = self._signature(family, params)
-        if key != self._key or start != self._start or stop < self._stop:
-            self._key, self._start, self._stop = key, start, start
-            self._prefix = np.zeros((0, self.storage.horizon))
-            self._scores = np.zeros((0, self.storage.horizon, family.n_params))
-        if stop > self._stop:
-            new = slice(self._stop, stop)
-            obs, act, mask = self.storage.observations[new], self.storage.actions[new], self.storage.mask[new]
-            prefix = policy_prefix(family, params, obs, act, mask)
-            scores = np.zeros((*mask.shape, family.n_params))
-            scores[mask] = family.score(params, obs[mask], act[mask])
-            self._prefix = np.concatenate([self._prefix, prefix])
-            self._scores = np.concatenate([self._scores, np.cumsum(scores, axis=1)])
-            self._stop = stop
-        return self._prefix[: stop - start], self._scores[: stop - start]
+        return self._prefix.get(self._signature(family, params), family, params, *self._range(rows))
+
+    def scores(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
+        """
+        :param family: density family of the current policy
+        :param params: its flat mean parameters
+        :param rows: a contiguous row range (default: every stored trajectory)
+        :return: cumulative scores ``(n, T, d)`` (frozen after each episode's end)
+        """
+        return self._scores.get(self._signature(family, params), family, params, *self._range(rows))
+
+    def evaluate(
+        self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:return: :meth:`prefix` and :meth:`scores` of ``rows`` at ``params``."""
+        return self.prefix(family, params, rows), self.scores(family, params, rows)

@@ -28,8 +28,11 @@ PER_DECISION_ESTIMATORS = ("PD-IS", "PD-MIS", "PDCV", "GPOMDP")
 TRANSFER_ESTIMATORS = ("IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV")
 #: estimators without transfer: they use the last target batch only
 NO_TRANSFER_ESTIMATORS = ("GPOMDP", "REINFORCE")
+#: estimators with regression control variates (cross-fitting needs two trajectories per component)
+CONTROL_VARIATE_ESTIMATORS = ("CV", "PDCV")
 
 __all__ = [
+    "CONTROL_VARIATE_ESTIMATORS",
     "ESTIMATORS",
     "NO_TRANSFER_ESTIMATORS",
     "PER_DECISION_ESTIMATORS",

@@ -99,7 +99,7 @@ def _least_squares(targets: np.ndarray, design: np.ndarray) -> np.ndarray:
     return _solve_factored([r], [projected], squared)
 
 
-def _drop_dependent_column(cv_columns: np.ndarray, alpha_groups: np.ndarray) -> np.ndarray:
+def drop_dependent_column(cv_columns: np.ndarray, alpha_groups: np.ndarray) -> np.ndarray:
     # sum_g alpha_g psi_g == 0 exactly: drop the column of the largest group to remove the collinearity before
     # the solver sees it (least-squares residuals do not depend on which one is dropped). With one group, psi == 0.
     if cv_columns.shape[-1] != alpha_groups.shape[0]:
@@ -111,6 +111,58 @@ def _drop_dependent_column(cv_columns: np.ndarray, alpha_groups: np.ndarray) -> 
     return cv_columns[..., keep]
 
 
+def fit_residuals(
+    targets: np.ndarray,
+    design: np.ndarray,
+    component: np.ndarray,
+    alpha: np.ndarray,
+    fit: CVFit = "crossfit",
+    n_folds: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Control-variate estimates ``mean(y - X beta)`` of many regression problems sharing the same trajectories, and
+    each trajectory's residual (held out from the fit of its ``beta`` when cross-fitted).
+
+    :param targets: ``(B, n)`` one row per problem
+    :param design: ``(B, n, p)`` control variates of each problem
+    :param component: component index per trajectory ``(n,)`` (0..M-1)
+    :param alpha: component proportions ``(M,)`` (n_j / n)
+    :param fit: ``"crossfit"`` (unbiased) or ``"insample"``
+    :param n_folds: requested folds for cross-fitting
+    :return: ``(B,)`` estimates and ``(B, n)`` residuals
+    """
+    n = targets.shape[1]
+    if n == 0:
+        raise ValueError("cannot estimate a gradient from zero trajectories")
+    if fit == "insample":
+        beta = _least_squares(targets, design)
+        residuals = targets - np.einsum("bnp,bp->bn", design, beta)
+        return np.mean(residuals, axis=1), residuals
+    if fit != "crossfit":
+        raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
+    folds_used = effective_folds(component, n_folds)
+    folds = component_folds(component, folds_used)
+    n_components = alpha.shape[0]
+    estimate = np.zeros(targets.shape[0])
+    residuals = np.empty_like(targets)
+    blocks = [_qr_factor(targets[:, folds == fold], design[:, folds == fold]) for fold in range(folds_used)]
+    for fold in range(folds_used):
+        held_out = folds == fold
+        train_blocks = [block for other, block in enumerate(blocks) if other != fold]
+        squared_norms = np.sum([b[2] for b in train_blocks], axis=0)
+        beta = _solve_factored([b[0] for b in train_blocks], [b[1] for b in train_blocks], squared_norms)
+        held_residuals = targets[:, held_out] - np.einsum("bnp,bp->bn", design[:, held_out], beta)
+        residuals[:, held_out] = held_residuals
+        held_component = component[held_out]
+        # Per-component means of the held-out residuals, recombined with alpha_j (the mixture q_alpha).
+        sums = np.zeros((targets.shape[0], n_components))
+        np.add.at(sums.T, held_component, held_residuals.T)
+        counts = np.bincount(held_component, minlength=n_components)
+        present = counts > 0
+        estimate += (sums[:, present] / counts[present]) @ alpha[present]
+    return estimate / folds_used, residuals
+
+
 def fit_residual_means(
     targets: np.ndarray,
     design: np.ndarray,
@@ -120,7 +172,7 @@ def fit_residual_means(
     n_folds: int = 5,
 ) -> np.ndarray:
     """
-    Control-variate estimates ``mean(y - X beta)`` of many regression problems sharing the same trajectories.
+    Control-variate estimates ``mean(y - X beta)`` of many regression problems (:func:`fit_residuals`).
 
     :param targets: ``(B, n)`` one row per problem
     :param design: ``(B, n, p)`` control variates of each problem
@@ -130,33 +182,7 @@ def fit_residual_means(
     :param n_folds: requested folds for cross-fitting
     :return: ``(B,)`` estimates
     """
-    n = targets.shape[1]
-    if n == 0:
-        raise ValueError("cannot estimate a gradient from zero trajectories")
-    if fit == "insample":
-        beta = _least_squares(targets, design)
-        return np.mean(targets - np.einsum("bnp,bp->bn", design, beta), axis=1)
-    if fit != "crossfit":
-        raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
-    folds_used = effective_folds(component, n_folds)
-    folds = component_folds(component, folds_used)
-    n_components = alpha.shape[0]
-    estimate = np.zeros(targets.shape[0])
-    blocks = [_qr_factor(targets[:, folds == fold], design[:, folds == fold]) for fold in range(folds_used)]
-    for fold in range(folds_used):
-        held_out = folds == fold
-        train_blocks = [block for other, block in enumerate(blocks) if other != fold]
-        squared_norms = np.sum([b[2] for b in train_blocks], axis=0)
-        beta = _solve_factored([b[0] for b in train_blocks], [b[1] for b in train_blocks], squared_norms)
-        residuals = targets[:, held_out] - np.einsum("bnp,bp->bn", design[:, held_out], beta)
-        held_component = component[held_out]
-        # Per-component means of the held-out residuals, recombined with alpha_j (the mixture q_alpha).
-        sums = np.zeros((targets.shape[0], n_components))
-        np.add.at(sums.T, held_component, residuals.T)
-        counts = np.bincount(held_component, minlength=n_components)
-        present = counts > 0
-        estimate += (sums[:, present] / counts[present]) @ alpha[present]
-    return estimate / folds_used
+    return fit_residuals(targets, design, component, alpha, fit, n_folds)[0]
 
 
 def cv_gradient(
@@ -188,7 +214,7 @@ def cv_gradient(
     """
     weighted_scores = (weights[:, None] * score_sums).T  # (d, n)
     targets = weighted_scores * returns[None, :]
-    psi = _drop_dependent_column(cv_columns, alpha_groups)
+    psi = drop_dependent_column(cv_columns, alpha_groups)
     design = np.concatenate([np.broadcast_to(psi, (targets.shape[0], *psi.shape)), weighted_scores[:, :, None]], axis=2)
     return fit_residual_means(targets, design, component, alpha, fit, n_folds)
 
@@ -225,7 +251,7 @@ def pdcv_gradient(
     n, horizon, dim = cumulative_scores.shape
     weighted_scores = weights[:, :, None] * cumulative_scores  # (n, T, d)
     targets = weighted_scores * discounted_rewards[:, :, None]
-    psi = _drop_dependent_column(cv_columns, alpha_groups)  # (n, T, K')
+    psi = drop_dependent_column(cv_columns, alpha_groups)  # (n, T, K')
     # Problems indexed by (t, d): targets (T*d, n), design (T*d, n, K'+1).
     targets_b = targets.transpose(1, 2, 0).reshape(horizon * dim, n)
     psi_b = np.broadcast_to(psi.transpose(1, 0, 2)[:, None], (horizon, dim, n, psi.shape[2]))

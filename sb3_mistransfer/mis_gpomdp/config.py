@@ -8,7 +8,8 @@ from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
 from sb3_mistransfer.common.trajectory_storage import validate_cap
-from sb3_mistransfer.estimators import ESTIMATORS, TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS, ESTIMATORS, TRANSFER_ESTIMATORS
+from sb3_mistransfer.mis_gpomdp.offline import offline_settings
 from sb3_mistransfer.models import make_model_estimator
 from sb3_mistransfer.models.pseudo_likelihood import check_pseudo_likelihood_std
 from sb3_mistransfer.models.source_models import source_model_settings
@@ -113,7 +114,7 @@ def _check_batch_settings(model: "MISGPOMDP", transfer: bool) -> None:
             f"n_min={model.n_min} exceeds max_batch_episodes={model.max_batch_episodes}: every adaptive batch holds at "
             "least n_min and at most max_batch_episodes episodes"
         )
-    if transfer and model.estimator in ("CV", "PDCV") and model.cv_fit == "crossfit":
+    if transfer and model.estimator in CONTROL_VARIATE_ESTIMATORS and model.cv_fit == "crossfit":
         if model.cv_folds < 2:
             raise ValueError(f"cv_fit='crossfit' needs cv_folds >= 2, got cv_folds={model.cv_folds}")
         smallest, name = (model.n_min, "n_min") if model.adaptive_batch else (model.batch_episodes, "batch_episodes")
@@ -189,6 +190,13 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
     make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
     _validate_source_models(model)
     check_pseudo_likelihood_std(model.pseudo_likelihood_std)
+    offline = offline_settings(model.offline_steps, model.offline_kwargs)
+    if offline.steps != 1 and not transfer:
+        raise ValueError(
+            f"offline_steps={model.offline_steps!r} needs an estimator that reweights stored data; {model.estimator} "
+            "uses each batch once (it has nothing to reuse). For several steps on the last batch only (as PPO does), "
+            "use estimator='PD-IS' with max_components=1 and offline_steps"
+        )
     if not _finite_number(model.gamma) or not 0.0 <= float(model.gamma) <= 1.0:
         raise ValueError(f"gamma must be a number in [0, 1], got {model.gamma!r}")
     if model.horizon is not None:
@@ -202,7 +210,7 @@ def check_sources(model: "MISGPOMDP", dataset: "TrajectoryDataset") -> None:
     :param model: the (validated) algorithm
     :param dataset: the source dataset
     """
-    if model.estimator in ("CV", "PDCV") and model.cv_fit == "crossfit" and dataset.n_components:
+    if model.estimator in CONTROL_VARIATE_ESTIMATORS and model.cv_fit == "crossfit" and dataset.n_components:
         sizes = dataset.component_sizes
         small = [int(j) for j in np.flatnonzero(sizes < 2)]
         if small:

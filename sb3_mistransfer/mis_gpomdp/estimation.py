@@ -1,11 +1,14 @@
 """
-The estimator dispatch of MISGPOMDP: which data, weights and pure estimator function each estimator name uses.
+The estimator table of MISGPOMDP: for every estimator name, which data and weights it uses and its gradient and
+return estimates (pure functions of :mod:`sb3_mistransfer.estimators`).
 
 Transfer estimators (IS ... PDCV) use every stored trajectory with importance weights; GPOMDP and REINFORCE use
 the last target batch alone with weights one. Both read the same :class:`TrajectoryBuffer`.
 """
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -28,6 +31,14 @@ from sb3_mistransfer.estimators import (
 )
 from sb3_mistransfer.estimators.control_variates import CVFit
 from sb3_mistransfer.estimators.gradients import BaselineMode
+from sb3_mistransfer.estimators.returns import (
+    ReturnEstimate,
+    cv_return,
+    on_policy_return,
+    pdcv_return,
+    per_decision_return,
+    trajectory_return,
+)
 
 
 @dataclass(frozen=True)
@@ -55,6 +66,113 @@ class EstimatorSettings:
         return self.name in PER_DECISION_ESTIMATORS
 
 
+class EstimationData:
+    """
+    What an estimator reads at one policy, each array computed on first use.
+
+    :param settings: the estimator
+    :param buffer: the stored trajectories
+    :param weights: the output of :func:`importance_weights` at ``theta``
+    :param family: the current policy's density family
+    :param theta: its parameters
+    """
+
+    def __init__(
+        self,
+        settings: EstimatorSettings,
+        buffer: TrajectoryBuffer,
+        weights: np.ndarray,
+        family: LinearGaussianFamily,
+        theta: np.ndarray,
+    ) -> None:
+        self.settings, self.buffer, self.weights = settings, buffer, weights
+        self.family, self.theta = family, theta
+        self.rows = estimation_rows(settings, buffer)
+
+    @cached_property
+    def scores(self) -> np.ndarray:
+        """``(n, T, d)`` cumulative scores, frozen after each episode's end."""
+        return self.buffer.cumulative_scores(self.family, self.theta, self.rows)
+
+    @cached_property
+    def discounted(self) -> np.ndarray:
+        """``(n, T)`` discounted rewards (zero after the end)."""
+        return self.buffer.discounted_rewards(self.rows)
+
+    @property
+    def returns(self) -> np.ndarray:
+        return self.discounted.sum(axis=1)
+
+    @cached_property
+    def control_variates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Mixture control variates ``(n, T, K)``, group and component proportions, component of each row."""
+        psi, alpha_groups = self.buffer.control_variates()
+        return psi, alpha_groups, self.buffer.component, self.buffer.component_sizes / len(self.buffer)
+
+    def cv_options(self) -> tuple[CVFit, int]:
+        return self.settings.cv_fit, self.settings.cv_folds
+
+
+def _cv_gradient(data: EstimationData) -> np.ndarray:
+    psi, alpha_groups, component, alpha = data.control_variates
+    w = data.weights[:, -1]
+    return cv_gradient(w, data.scores[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options())
+
+
+def _pdcv_gradient(data: EstimationData) -> np.ndarray:
+    psi, alpha_groups, component, alpha = data.control_variates
+    return pdcv_gradient(data.weights, data.scores, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options())
+
+
+def _cv_return(data: EstimationData) -> ReturnEstimate:
+    psi, alpha_groups, component, alpha = data.control_variates
+    return cv_return(data.weights[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options())
+
+
+def _pdcv_return(data: EstimationData) -> ReturnEstimate:
+    psi, alpha_groups, component, alpha = data.control_variates
+    return pdcv_return(data.weights, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options())
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """
+    One row of the estimator table.
+
+    :param gradient: the gradient estimate from the data at a policy
+    :param expected_return: the estimate of J at that policy and its standard error
+    """
+
+    gradient: Callable[[EstimationData], np.ndarray]
+    expected_return: Callable[[EstimationData], ReturnEstimate]
+
+
+# Cumulative scores stay frozen after an episode ends (zero reward there): GPOMDP's baseline term then keeps mean
+# zero, which a score masked to zero after the end would not (survival depends on earlier actions).
+ESTIMATOR_TABLE: dict[str, Estimator] = {
+    "IS": Estimator(
+        lambda d: trajectory_gradient(d.weights[:, -1], d.scores[:, -1], d.returns),
+        lambda d: trajectory_return(d.weights[:, -1], d.returns),
+    ),
+    "PD-IS": Estimator(
+        lambda d: per_decision_gradient(d.weights, d.scores, d.discounted),
+        lambda d: per_decision_return(d.weights, d.discounted),
+    ),
+    "CV": Estimator(_cv_gradient, _cv_return),
+    "PDCV": Estimator(_pdcv_gradient, _pdcv_return),
+    "GPOMDP": Estimator(
+        lambda d: gpomdp_gradient(d.scores, d.discounted, d.settings.baseline), lambda d: on_policy_return(d.returns)
+    ),
+    "REINFORCE": Estimator(
+        lambda d: reinforce_gradient(d.scores[:, -1], d.returns, d.settings.baseline),
+        lambda d: on_policy_return(d.returns),
+    ),
+}
+# MIS and PD-MIS are IS and PD-IS with balance-heuristic weights (see importance_weights).
+ESTIMATOR_TABLE["MIS"] = ESTIMATOR_TABLE["IS"]
+ESTIMATOR_TABLE["PD-MIS"] = ESTIMATOR_TABLE["PD-IS"]
+
+
 def estimation_rows(settings: EstimatorSettings, buffer: TrajectoryBuffer) -> slice:
     """:return: the rows an estimator uses: all of them, or the last target batch for GPOMDP/REINFORCE."""
     if len(buffer) == 0:
@@ -69,7 +187,8 @@ def importance_weights(
 ) -> np.ndarray:
     """
     :return: per-decision weights ``(n, T)`` of the estimator's rows at ``theta`` (the last column is the
-        trajectory weight); ones for the on-policy estimators
+        trajectory weight): own-component weights for IS and PD-IS, balance-heuristic ones for the other transfer
+        estimators, ones for the on-policy estimators
     """
     rows = estimation_rows(settings, buffer)
     if settings.name in ("IS", "PD-IS"):
@@ -90,37 +209,21 @@ def estimate_gradient(
     :param weights: the output of :func:`importance_weights` at ``theta``
     :return: the estimator's gradient of the expected return at ``theta``
     """
-    rows = estimation_rows(settings, buffer)
-    scores = buffer.cumulative_scores(family, theta, rows)
-    discounted = buffer.discounted_rewards(rows)
-    name = settings.name
-    if name == "GPOMDP":
-        # Cumulative scores stay frozen after an episode ends (zero reward there): the baseline term then keeps
-        # mean zero, which a score masked to zero after the end would not (survival depends on earlier actions).
-        return gpomdp_gradient(scores, discounted, settings.baseline)
-    if name == "REINFORCE":
-        return reinforce_gradient(scores[:, -1], discounted.sum(axis=1), settings.baseline)
-    if name in ("IS", "MIS"):
-        return trajectory_gradient(weights[:, -1], scores[:, -1], discounted.sum(axis=1))
-    if name in ("PD-IS", "PD-MIS"):
-        return per_decision_gradient(weights, scores, discounted)
-    psi, alpha_groups = buffer.control_variates()
-    alpha = buffer.component_sizes / len(buffer)
-    if name == "CV":
-        return cv_gradient(
-            weights[:, -1],
-            scores[:, -1],
-            discounted.sum(axis=1),
-            psi[:, -1],
-            alpha_groups,
-            buffer.component,
-            alpha,
-            settings.cv_fit,
-            settings.cv_folds,
-        )
-    return pdcv_gradient(
-        weights, scores, discounted, psi, alpha_groups, buffer.component, alpha, settings.cv_fit, settings.cv_folds
-    )
+    return ESTIMATOR_TABLE[settings.name].gradient(EstimationData(settings, buffer, weights, family, theta))
+
+
+def estimate_return(
+    settings: EstimatorSettings,
+    buffer: TrajectoryBuffer,
+    weights: np.ndarray,
+    family: LinearGaussianFamily,
+    theta: np.ndarray,
+) -> ReturnEstimate:
+    """
+    :param weights: the output of :func:`importance_weights` at ``theta``
+    :return: the estimator's estimate of the expected (discounted) return at ``theta`` and its standard error
+    """
+    return ESTIMATOR_TABLE[settings.name].expected_return(EstimationData(settings, buffer, weights, family, theta))
 
 
 def weights_ess(settings: EstimatorSettings, weights: np.ndarray) -> float:

@@ -37,10 +37,12 @@ from sb3_mistransfer.mis_gpomdp.estimation import (
     EstimatorSettings,
     adaptive_batch_size,
     estimate_gradient,
+    estimate_return,
     importance_weights,
     weights_ess,
 )
 from sb3_mistransfer.mis_gpomdp.log_schedule import LogInterval, LogSchedule
+from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, OfflineSettings, OfflineSteps, OfflineTrace, offline_settings
 from sb3_mistransfer.mis_gpomdp.policies import LinearPolicy
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
 from sb3_mistransfer.mis_gpomdp.target import (
@@ -127,6 +129,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
         in the order they were given; the current batch is always kept. The rule never looks at returns or
         weights, so every estimator stays unbiased; it bounds memory and the cost per iteration
     :param max_components: keep at most this many components (batches and source components); ``None``: all
+    :param offline_steps: optimizer steps per target batch on all stored data: ``1`` (the paper's algorithm), an
+        integer ``K`` (further steps while the ESS at the candidate parameters stays at least ``ess_min``) or
+        ``"auto"`` (each step a line search on a trust bound of the estimated return, see
+        :mod:`sb3_mistransfer.mis_gpomdp.offline`); transfer estimators only
+    :param offline_kwargs: settings of ``offline_steps="auto"``: ``max_steps`` (default 20), ``penalty`` (the
+        bound's penalty coefficient, default 1) and ``max_evaluations`` (candidates per line search, default 10)
     :param gamma: discount factor; ``None`` takes the env's ``gamma`` attribute (0.99 if it has none)
     :param horizon: episode horizon T; ``None`` takes the env's time limit (``env.spec.max_episode_steps`` or a
         ``TimeLimit`` wrapper); an env without any limit is wrapped in ``TimeLimit(env, DEFAULT_HORIZON)`` (1000 steps)
@@ -168,6 +176,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         baseline: str = "loo",
         max_trajectories: int | None = None,
         max_components: int | None = None,
+        offline_steps: OfflineSteps = 1,
+        offline_kwargs: dict[str, Any] | None = None,
         gamma: float | None = None,
         horizon: int | None = None,
         stats_window_size: int = 100,
@@ -228,6 +238,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.baseline = baseline
         self.max_trajectories = max_trajectories
         self.max_components = max_components
+        self.offline_steps = offline_steps
+        self.offline_kwargs = offline_kwargs
         self._gamma_from_env = gamma is None
         self.horizon = horizon
         if _init_setup_model:
@@ -266,6 +278,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.last_ess = float("nan")
         self._budget_steps: int | None = None
         self.last_weights: np.ndarray | None = None
+        self.offline_trace: OfflineTrace | None = None
+        self._offline: OfflineSettings = offline_settings(self.offline_steps, self.offline_kwargs)
         self.trajectory_buffer: TrajectoryBuffer | None = None
         self.target_model_estimator: ModelEstimator | None = None
         self._estimated_source_models: dict[str, TransitionModel] = {}
@@ -524,6 +538,18 @@ class MISGPOMDP(OnPolicyAlgorithm):
         """:return: the chosen estimator's gradient of the expected return at the current policy, on the stored data."""
         return self._weights_and_gradient()[1]
 
+    def estimate_return(self) -> tuple[float, float]:
+        """
+        :return: the chosen estimator's estimate of the expected discounted return ``J`` at the current policy on the
+            stored data, and its standard error (GPOMDP and REINFORCE: the mean return of the last batch)
+        """
+        settings, buffer = self.estimator_settings, self._require_data()
+        family, theta = self.policy.density_family(), self.policy.get_params()
+        return estimate_return(settings, buffer, self._weights(), family, theta)
+
+    def _ess(self, weights: np.ndarray) -> float:
+        return weights_ess(self.estimator_settings, weights)
+
     def effective_sample_size(self) -> float:
         """:return: ESS of the estimator's weights on the stored data (minimum over t for per-decision estimators)."""
         if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
@@ -668,21 +694,24 @@ class MISGPOMDP(OnPolicyAlgorithm):
     # -- training -----------------------------------------------------------------------------------------------
 
     def train(self) -> None:
-        """One gradient-ascent step with the chosen estimator on the stored data, then log the statistics."""
+        """
+        The gradient-ascent steps of one batch with the chosen estimator on the stored data (one, or several with
+        ``offline_steps``), then log the statistics of the first (at the parameters the batch was collected with).
+        """
         self.policy.set_training_mode(True)
         # A NaN or infinite step would turn theta into NaN/inf: refuse it before anything changes.
         check_learning_rate(self.lr_schedule(self._current_progress_remaining), self._current_progress_remaining)
         self._update_learning_rate(self.policy.optimizer)
         buffer = self._require_data()
-        weights, gradient = self._weights_and_gradient()
-        if not np.all(np.isfinite(gradient)):
-            raise ValueError(f"the {self.estimator} gradient is not finite ({gradient}); check the data and the step size")
-        self.last_ess = weights_ess(self.estimator_settings, weights)
+        collected_at = self.policy.get_params()
+        trace = InnerLoop(self, self._offline).run()
+        self.offline_trace = trace
+        assert trace.first_weights is not None
+        weights, gradient = trace.first_weights, trace.steps[0].gradient
+        self.last_ess = trace.steps[0].ess
         self.last_weights = weights
-        self.policy.optimizer.zero_grad()
-        self.policy.set_gradient(gradient)
-        self.policy.optimizer.step()
         self._n_updates += 1
+        self._record_returns(weights, collected_at, trace)
 
         trajectory_weights = weights[:, -1]
         theta = self.policy.get_params()
@@ -709,6 +738,18 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if self.target_model_estimator is not None:
             for name, value in self.target_model_estimator.diagnostics().items():
                 self.logger.record(f"train/model_{name}", value)
+
+    def _record_returns(self, weights: np.ndarray, theta: np.ndarray, trace: OfflineTrace) -> None:
+        """Log the return estimate at the batch's parameters and what the offline steps did."""
+        family = self.policy.density_family()  # the std is not changed by the steps unless it is learned
+        estimate, error = estimate_return(self.estimator_settings, self._require_data(), weights, family, theta)
+        self.logger.record("train/return_estimate", estimate)
+        self.logger.record("train/return_se", error)
+        if self._offline.max_steps > 1:
+            self.logger.record("train/offline_steps", trace.n_accepted)
+            self.logger.record("train/offline_stop", trace.stop, exclude="tensorboard")
+        if self._offline.automatic:
+            self.logger.record("train/bound", trace.steps[-1].bound)
 
     def _record_task_statistics(self, trajectory_weights: np.ndarray, buffer: TrajectoryBuffer) -> None:
         """
@@ -809,6 +850,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "_mid_episode",
             "_budget_steps",
             "last_weights",
+            "offline_trace",
+            "_offline",
             "_estimated_source_models",
             "_pseudo",
         ]

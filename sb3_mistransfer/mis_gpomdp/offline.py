@@ -1,0 +1,330 @@
+"""
+Several optimizer steps per target batch on all stored data ("offline steps"), with a stopping rule computed from
+the stored data only.
+
+Every stored trajectory keeps its behaviour mixture density, so the MIS estimates of the gradient and of the return
+can be evaluated at any parameters without new episodes; within a batch only the current policy's densities and
+the control-variate fits change. After each target batch the learner takes up to ``K`` steps, each re-estimating
+the gradient with the chosen estimator at the current parameters:
+
+- ``offline_steps=K`` (an integer): the first step is the usual one; every further step is undone, and the batch
+  ends, when the effective sample size at the candidate parameters (per-decision: the minimum over t) falls below
+  ``ess_min``.
+- ``offline_steps="auto"``: every step, the first included, is a line search along the optimizer's proposed step
+  ``d`` on a trust bound in the spirit of POIS (Metelli et al., NeurIPS 2018),
+  ``B(theta) = J_hat(theta) - penalty * R_max * sqrt(d_2(theta) / N)``: the chosen estimator's return estimate
+  minus the maximal deviation of the stored returns from their mean times the relative standard error that the
+  exponentiated 2-Rényi divergence ``d_2`` from the behaviour mixture allows with ``N`` trajectories. ``d_2`` is
+  computed from the policies themselves (closed form per stored state, multiplied along each trajectory and
+  bounded over the mixture's components: :func:`~sb3_mistransfer.estimators.divergence.mixture_log_renyi2`), not
+  from the weights, whose sample statistics look fine exactly where they are least reliable. The search tries
+  ``theta + eta d`` for ``eta = 1``, then doubles ``eta`` while the bound improves, or halves it until the bound
+  beats its value at ``theta`` (at most ``max_evaluations`` candidates); candidates below the ESS floor do not
+  count. If none improves, the step is undone and the batch ends; at most ``max_steps`` steps per batch.
+
+Each step costs about the estimator part of one iteration (the policy's prefix densities on the stored states, the
+estimates) plus, for ``"auto"``, the candidates of the line search; the mixture caches are never rebuilt.
+"""
+
+import copy
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import torch as th
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+from sb3_mistransfer.estimators.divergence import gaussian_log_renyi2, mixture_log_renyi2
+from sb3_mistransfer.mis_gpomdp.estimation import estimate_gradient, estimate_return, importance_weights
+
+if TYPE_CHECKING:
+    from sb3_mistransfer.buffer import TrajectoryBuffer
+    from sb3_mistransfer.mis_gpomdp.mis_gpomdp import MISGPOMDP
+
+OfflineSteps = int | Literal["auto"]
+#: steps per batch at most with ``offline_steps="auto"``
+AUTO_MAX_STEPS = 20
+#: penalty coefficient of the trust bound (``offline_kwargs["penalty"]``)
+DEFAULT_PENALTY = 1.0
+#: candidates per line search at most (``offline_kwargs["max_evaluations"]``)
+DEFAULT_MAX_EVALUATIONS = 10
+_OFFLINE_KEYS = ("max_steps", "penalty", "max_evaluations")
+
+
+@dataclass(frozen=True)
+class OfflineSettings:
+    """
+    Validated offline-step settings.
+
+    :param steps: an integer ``K >= 1`` (1: one step per batch, the paper's algorithm) or ``"auto"``
+    :param max_steps: steps per batch at most (``K``, or :data:`AUTO_MAX_STEPS` for ``"auto"``)
+    :param penalty: coefficient of the trust bound's penalty (``"auto"``)
+    :param max_evaluations: candidates per line search at most (``"auto"``)
+    """
+
+    steps: OfflineSteps = 1
+    max_steps: int = 1
+    penalty: float = DEFAULT_PENALTY
+    max_evaluations: int = DEFAULT_MAX_EVALUATIONS
+
+    @property
+    def automatic(self) -> bool:
+        return self.steps == "auto"
+
+
+def offline_settings(steps: Any, kwargs: dict[str, Any] | None) -> OfflineSettings:
+    """
+    :param steps: ``offline_steps``: an integer >= 1 or ``"auto"``
+    :param kwargs: ``offline_kwargs``: ``max_steps``, ``penalty``, ``max_evaluations`` (``"auto"`` only)
+    :return: the settings
+    """
+    automatic = isinstance(steps, str) and steps == "auto"
+    if not automatic and (isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1):
+        raise ValueError(f"offline_steps must be a positive integer or 'auto', got {steps!r}")
+    options = dict(kwargs or {})
+    unknown = set(options) - set(_OFFLINE_KEYS)
+    if unknown:
+        raise ValueError(f"unknown offline_kwargs {sorted(unknown)}; expected a subset of {list(_OFFLINE_KEYS)}")
+    if options and not automatic:
+        raise ValueError("offline_kwargs configure offline_steps='auto' (an integer offline_steps takes none)")
+    max_steps = options.get("max_steps", AUTO_MAX_STEPS if automatic else int(steps))
+    evaluations = options.get("max_evaluations", DEFAULT_MAX_EVALUATIONS)
+    for name, value in (("max_steps", max_steps), ("max_evaluations", evaluations)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ValueError(f"offline_kwargs['{name}'] must be a positive integer, got {value!r}")
+    penalty = options.get("penalty", DEFAULT_PENALTY)
+    if isinstance(penalty, bool) or not isinstance(penalty, int | float) or not np.isfinite(penalty) or penalty < 0:
+        raise ValueError(f"offline_kwargs['penalty'] must be a finite number >= 0, got {penalty!r}")
+    return OfflineSettings("auto" if automatic else int(steps), int(max_steps), float(penalty), int(evaluations))
+
+
+@dataclass
+class OfflineStep:
+    """
+    One step of the inner loop, as decided from the stored data.
+
+    :param theta: the parameters the gradient was estimated at
+    :param gradient: that gradient (the chosen estimator at ``theta``)
+    :param ess: the ESS at ``theta``
+    :param accepted: whether the step was kept (else it was undone and the batch ended)
+    :param step_scale: ``eta``, the multiple of the optimizer's proposed step that was kept (``"auto"``)
+    :param bound: the trust bound at ``theta`` (``"auto"``)
+    """
+
+    theta: np.ndarray
+    gradient: np.ndarray
+    ess: float
+    accepted: bool
+    step_scale: float = 1.0
+    bound: float = float("nan")
+
+
+@dataclass
+class OfflineTrace:
+    """
+    What the inner loop of the last batch did.
+
+    :param steps: every step tried, in order
+    :param stop: why it ended: ``"cap"`` (``max_steps`` taken), ``"ess"`` (the ESS floor) or ``"bound"`` (no
+        candidate improved the trust bound)
+    :param first_weights: the weights at the parameters the batch was collected with (the usual statistics)
+    """
+
+    steps: list[OfflineStep] = field(default_factory=list)
+    stop: str = "cap"
+    first_weights: np.ndarray | None = None
+
+    @property
+    def n_accepted(self) -> int:
+        return sum(step.accepted for step in self.steps)
+
+
+class TrustBound:
+    """
+    ``B(theta) = J_hat(theta) - penalty * R_max * sqrt(d_2(theta) / N)`` on the stored data (fixed during a batch).
+
+    :param model: the learner (its buffer, estimator and policy)
+    :param penalty: the penalty coefficient
+    """
+
+    def __init__(self, model: "MISGPOMDP", penalty: float) -> None:
+        buffer = model._require_data()
+        self.model = model
+        self.penalty = penalty
+        self.n = len(buffer)
+        returns = buffer.discounted_rewards().sum(axis=1)
+        self.return_range = float(np.max(np.abs(returns - returns.mean())))
+        # Each stored step under its own behaviour policy: its mean and log-std, computed once per batch.
+        self.behaviour_means = np.zeros((self.n, buffer.horizon, buffer.action_dim))
+        self.behaviour_log_std = np.zeros((self.n, 1, buffer.action_dim))
+        for comp in buffer.components:
+            rows = comp.rows
+            self.behaviour_means[rows] = comp.family.mean(comp.params, buffer.observations[rows])
+            self.behaviour_log_std[rows] = comp.family.log_std
+        self.mask = buffer.mask
+        self.component = buffer.component
+        self.alpha = buffer.component_sizes / self.n
+
+    def log_divergence(self) -> float:
+        """:return: ``log d_2`` bound from the current policy to the behaviour mixture"""
+        buffer = self.model._require_data()
+        family, theta = self.model.policy.density_family(), self.model.policy.get_params()
+        means = family.mean(theta, buffer.observations)
+        per_step = gaussian_log_renyi2(means, family.log_std, self.behaviour_means, self.behaviour_log_std)
+        per_trajectory = np.sum(np.where(self.mask, per_step, 0.0), axis=1)
+        return mixture_log_renyi2(per_trajectory, self.component, self.alpha)
+
+    def __call__(self, weights: np.ndarray) -> float:
+        """:return: the bound at the current policy, given its importance weights"""
+        model = self.model
+        family, theta = model.policy.density_family(), model.policy.get_params()
+        estimate, _ = estimate_return(model.estimator_settings, model._require_data(), weights, family, theta)
+        log_penalty = 0.5 * (self.log_divergence() - np.log(self.n))
+        penalty = self.penalty * self.return_range * float(np.exp(min(log_penalty, 700.0)))
+        return float(estimate - penalty)
+
+
+class InnerLoop:
+    """
+    The offline steps of one batch (see the module docstring).
+
+    :param model: the learner, after the batch was stored
+    :param settings: the offline-step settings
+    """
+
+    def __init__(self, model: "MISGPOMDP", settings: OfflineSettings) -> None:
+        self.model = model
+        self.settings = settings
+        self.policy = model.policy
+        self.optimizer = model.policy.optimizer
+        self.buffer: TrajectoryBuffer = model._require_data()
+
+    # -- the policy's parameters as one vector ------------------------------------------------------------------
+
+    def _vector(self) -> th.Tensor:
+        return parameters_to_vector(self.policy.parameters()).detach().clone()
+
+    def _set_vector(self, vector: th.Tensor) -> None:
+        with th.no_grad():
+            vector_to_parameters(vector, self.policy.parameters())
+
+    def weights(self) -> np.ndarray:
+        """:return: the estimator's weights at the current parameters"""
+        model = self.model
+        return importance_weights(
+            model.estimator_settings, self.buffer, self.policy.density_family(), self.policy.get_params()
+        )
+
+    def gradient(self, weights: np.ndarray) -> np.ndarray:
+        """:return: the estimator's gradient at the current parameters (checked finite)"""
+        model = self.model
+        gradient = estimate_gradient(
+            model.estimator_settings, self.buffer, weights, self.policy.density_family(), self.policy.get_params()
+        )
+        if not np.all(np.isfinite(gradient)):
+            raise ValueError(f"the {model.estimator} gradient is not finite ({gradient}); check the data and the step size")
+        return gradient
+
+    def _propose(self, gradient: np.ndarray) -> None:
+        self.optimizer.zero_grad()
+        self.policy.set_gradient(gradient)
+        self.optimizer.step()
+
+    def run(self) -> OfflineTrace:
+        """Take the batch's steps; the policy ends at the last accepted parameters."""
+        settings, model = self.settings, self.model
+        trace = OfflineTrace()
+        weights = self.weights()
+        trace.first_weights = weights
+        bound = TrustBound(model, settings.penalty) if settings.automatic else None
+        value = bound(weights) if bound is not None else float("nan")
+        for k in range(settings.max_steps):
+            ess = model._ess(weights)
+            if bound is None and k > 0 and ess < model.ess_min:
+                trace.stop = "ess"  # only after the usual first step: every later candidate was checked
+                return trace
+            step = OfflineStep(self.policy.get_params(), self.gradient(weights), ess, accepted=True, bound=value)
+            trace.steps.append(step)
+            start, state = self._vector(), copy.deepcopy(self.optimizer.state_dict())
+            self._propose(step.gradient)
+            if bound is not None:
+                searched = self._line_search(bound, start, self._vector() - start, value)
+                if searched is not None:
+                    step.step_scale, value, weights = searched
+                    continue
+                trace.stop = "bound"
+            elif k == 0:  # the usual step
+                if settings.max_steps > 1:
+                    weights = self.weights()
+                continue
+            else:
+                weights = self.weights()
+                if model._ess(weights) >= model.ess_min:
+                    continue
+                trace.stop = "ess"
+            step.accepted = False
+            self._set_vector(start)
+            self.optimizer.load_state_dict(state)
+            return trace
+        trace.stop = "cap"
+        return trace
+
+    def _line_search(
+        self, bound: TrustBound, start: th.Tensor, direction: th.Tensor, base: float
+    ) -> tuple[float, float, np.ndarray] | None:
+        """
+        Search ``start + eta * direction`` for a bound above ``base``: ``eta = 1``, then doubling while it improves,
+        or halving until it beats ``base``. Leaves the policy at the best candidate found.
+
+        :return: ``(eta, bound, weights)`` of the best candidate, or None when none beats ``base``
+        """
+        evaluations = 0
+
+        def value(eta: float) -> tuple[float, np.ndarray | None]:
+            nonlocal evaluations
+            evaluations += 1
+            self._set_vector(start + eta * direction)
+            try:
+                weights = self.weights()
+            except ValueError:  # weights overflow far from the data: not a candidate
+                return -np.inf, None
+            if self.model._ess(weights) < self.model.ess_min:
+                return -np.inf, weights
+            return bound(weights), weights
+
+        best: tuple[float, float, np.ndarray] | None = None
+        first, weights = value(1.0)
+        if first > base and weights is not None:
+            best = (1.0, first, weights)
+            eta = 2.0
+            while evaluations < self.settings.max_evaluations:
+                candidate, weights = value(eta)
+                if not candidate > best[1] or weights is None:
+                    break
+                best = (eta, candidate, weights)
+                eta *= 2.0
+        else:
+            eta = 0.5
+            while evaluations < self.settings.max_evaluations:
+                candidate, weights = value(eta)
+                if candidate > base and weights is not None:
+                    best = (eta, candidate, weights)
+                    break
+                eta *= 0.5
+        if best is not None:
+            self._set_vector(start + best[0] * direction)
+        return best
+
+
+__all__ = [
+    "AUTO_MAX_STEPS",
+    "DEFAULT_MAX_EVALUATIONS",
+    "DEFAULT_PENALTY",
+    "InnerLoop",
+    "OfflineSettings",
+    "OfflineStep",
+    "OfflineSteps",
+    "OfflineTrace",
+    "TrustBound",
+    "offline_settings",
+]

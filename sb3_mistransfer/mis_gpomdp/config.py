@@ -23,6 +23,47 @@ SOURCE_MODELS = ("known", "estimated")
 _ESTIMATOR_ALIASES = {name.replace("-", ""): name for name in ESTIMATORS}
 
 
+#: estimators with control variates, whose coefficients ``cv_fit="crossfit"`` fits on the other episodes' folds
+CROSSFIT_ESTIMATORS = ("CV", "PDCV")
+
+
+def min_batch_episodes(estimator: str, cv_fit: str) -> int:
+    """
+    The fewest episodes a batch (and a source component) may hold for an estimator: cross-fitted control variates
+    fit the coefficients of each episode on the other episodes, so they need two; every other estimator works with
+    one. The one source of this bound, for the checks below and for the rl-zoo search space.
+
+    :param estimator: canonical estimator name (see :func:`normalize_estimator`)
+    :param cv_fit: ``"crossfit"`` or ``"insample"``
+    :return: the smallest valid ``n_min`` (adaptive batches) or ``batch_episodes`` (fixed batches)
+    """
+    return 2 if estimator in CROSSFIT_ESTIMATORS and cv_fit == "crossfit" else 1
+
+
+def default_adaptive_batch(estimator: str) -> bool:
+    """
+    :param estimator: canonical estimator name
+    :return: what ``adaptive_batch=None`` means: adaptive batches for the transfer estimators (the ESS needs
+        importance weights), fixed ones for GPOMDP and REINFORCE
+    """
+    return estimator in TRANSFER_ESTIMATORS
+
+
+def largest_batch_episodes(adaptive_batch: bool, n_min: int, ess_min: float, batch_episodes: int) -> int:
+    """
+    The largest batch an iteration can collect: the ESS rule asks for ``max{n_min, min{ess_min, n'_0}}`` episodes,
+    at most ``max(n_min, ceil(ess_min))`` (Proposition A.2); a fixed batch has ``batch_episodes``.
+    ``max_trajectories`` may not be smaller (the current batch is never evicted).
+
+    :param adaptive_batch: whether batches are adaptive
+    :param n_min: smallest adaptive batch
+    :param ess_min: ESS an adaptive batch needs
+    :param batch_episodes: size of a fixed batch
+    :return: that number of episodes
+    """
+    return max(n_min, int(np.ceil(ess_min))) if adaptive_batch else batch_episodes
+
+
 def normalize_estimator(name: str) -> str:
     """
     Canonical estimator name (case-insensitive; ``"pdmis"``, ``"pd_mis"`` and ``"PD-MIS"`` are the same).
@@ -100,7 +141,7 @@ def optimizer_class(optimizer: str | None, policy_kwargs: dict[str, Any] | None)
     return chosen
 
 
-def _check_batch_settings(model: "MISGPOMDP", transfer: bool) -> None:
+def _check_batch_settings(model: "MISGPOMDP") -> None:
     for name in ("n_min", "batch_episodes", "max_batch_episodes", "cv_folds"):
         setattr(model, name, _positive_int(name, getattr(model, name)))
     if not _finite_number(model.ess_min) or model.ess_min <= 0:
@@ -110,14 +151,15 @@ def _check_batch_settings(model: "MISGPOMDP", transfer: bool) -> None:
             f"n_min={model.n_min} exceeds max_batch_episodes={model.max_batch_episodes}: every adaptive batch holds at "
             "least n_min and at most max_batch_episodes episodes"
         )
-    if transfer and model.estimator in ("CV", "PDCV") and model.cv_fit == "crossfit":
+    fewest = min_batch_episodes(model.estimator, model.cv_fit)
+    if fewest > 1:  # cross-fitted control variates
         if model.cv_folds < 2:
             raise ValueError(f"cv_fit='crossfit' needs cv_folds >= 2, got cv_folds={model.cv_folds}")
         smallest, name = (model.n_min, "n_min") if model.adaptive_batch else (model.batch_episodes, "batch_episodes")
-        if smallest < 2:
+        if smallest < fewest:
             raise ValueError(
                 f"{name}={smallest} with estimator={model.estimator!r} and cv_fit='crossfit': cross-fitted control "
-                f"variates need at least 2 episodes in every batch; use {name} >= 2 or cv_fit='insample'"
+                f"variates need at least {fewest} episodes in every batch; use {name} >= {fewest} or cv_fit='insample'"
             )
 
 
@@ -126,10 +168,11 @@ def _validate_cap(model: "MISGPOMDP") -> None:
     model.max_trajectories, model.max_components = validate_cap(model.max_trajectories, model.max_components)
     if model.max_trajectories is None:
         return
+    largest = largest_batch_episodes(bool(model.adaptive_batch), model.n_min, model.ess_min, model.batch_episodes)
     if model.adaptive_batch:
-        largest, source = max(model.n_min, int(np.ceil(model.ess_min))), f"max(n_min={model.n_min}, ess_min={model.ess_min})"
+        source = f"max(n_min={model.n_min}, ess_min={model.ess_min})"
     else:
-        largest, source = model.batch_episodes, f"batch_episodes={model.batch_episodes}"
+        source = f"batch_episodes={model.batch_episodes}"
     if model.max_trajectories < largest:
         raise ValueError(
             f"max_trajectories={model.max_trajectories} is smaller than the largest batch an iteration can collect "
@@ -166,7 +209,7 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
     _check_learning_rate_argument(model.learning_rate)
     transfer = model.estimator in TRANSFER_ESTIMATORS
     if model.adaptive_batch is None:
-        model.adaptive_batch = transfer
+        model.adaptive_batch = default_adaptive_batch(model.estimator)
     if not isinstance(model.adaptive_batch, bool | np.bool_):
         raise ValueError(f"adaptive_batch must be True, False or None, got {model.adaptive_batch!r}")
     if model.adaptive_batch and not transfer:
@@ -180,7 +223,7 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
         raise ValueError(f"unknown cv_groups {model.cv_groups!r}; expected one of {CV_GROUPINGS}")
     if model.baseline not in BASELINES:
         raise ValueError(f"unknown baseline {model.baseline!r}; expected one of {BASELINES}")
-    _check_batch_settings(model, transfer)
+    _check_batch_settings(model)
     _validate_cap(model)
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
     make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
@@ -198,9 +241,10 @@ def check_sources(model: "MISGPOMDP", dataset: "TrajectoryDataset") -> None:
     :param model: the (validated) algorithm
     :param dataset: the source dataset
     """
-    if model.estimator in ("CV", "PDCV") and model.cv_fit == "crossfit" and dataset.n_components:
+    fewest = min_batch_episodes(model.estimator, model.cv_fit)
+    if fewest > 1 and dataset.n_components:
         sizes = dataset.component_sizes
-        small = [int(j) for j in np.flatnonzero(sizes < 2)]
+        small = [int(j) for j in np.flatnonzero(sizes < fewest)]
         if small:
             meta = dataset.components[small[0]]
             raise ValueError(

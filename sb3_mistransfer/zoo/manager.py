@@ -8,7 +8,8 @@ imported too late). :func:`register` adds
 - ``mis_gpomdp``: :class:`~sb3_mistransfer.MISGPOMDP` (estimator from the config, default PDCV);
 - ``gpomdp``: the same class with ``estimator: GPOMDP`` by default (no transfer; ``REINFORCE`` is also accepted),
 
-to that dict (every rl_zoo3 module shares the one object), adds hyperparameter samplers for ``-optimize``, and
+to that dict (every rl_zoo3 module shares the one object), adds hyperparameter samplers for ``-optimize`` (whose
+search space is :mod:`sb3_mistransfer.zoo.search_space`), and
 replaces the experiment manager used by ``rl_zoo3.train`` with :class:`MisTransferExperimentManager`, which
 
 - turns the ``sources`` hyperparameter (a path, an inline spec, or a list) into a dataset before the model is
@@ -29,7 +30,7 @@ import types
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 # isort: off
 import rl_zoo3  # (first: applies rl_zoo3's gym patches, as rl_zoo3's own scripts do)
@@ -39,7 +40,6 @@ import rl_zoo3.train
 import rl_zoo3.utils
 
 # isort: on
-import optuna
 from rl_zoo3.exp_manager import ExperimentManager
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import ProgressBarCallback
@@ -49,6 +49,7 @@ from sb3_mistransfer.dataset import TrajectoryDataset
 from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.mis_gpomdp import normalize_estimator
+from sb3_mistransfer.zoo.search_space import DEFAULT_ESTIMATORS, Sampler, make_sampler, search_ranges
 from sb3_mistransfer.zoo.sources import SourcesSpecError, load_sources, parse_kwargs_string, parse_sources
 
 #: rl_zoo3 algorithm names registered by :func:`register`
@@ -77,21 +78,9 @@ def default_config(algo: str) -> Path | None:
     return None
 
 
-def sample_mis_gpomdp_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """Optuna sampler (``-optimize``) for ``mis_gpomdp``: step size and the adaptive-batch constants."""
-    return {
-        "learning_rate": trial.suggest_float("learning_rate", 1e-6, 1e-1, log=True),
-        "n_min": trial.suggest_int("n_min", 1, 10),
-        "ess_min": trial.suggest_float("ess_min", 5.0, 100.0, log=True),
-    }
-
-
-def sample_gpomdp_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """Optuna sampler (``-optimize``) for ``gpomdp``: step size and batch size."""
-    return {
-        "learning_rate": trial.suggest_float("learning_rate", 1e-6, 1e-1, log=True),
-        "batch_episodes": trial.suggest_int("batch_episodes", 2, 50),
-    }
+def _samplers() -> dict[str, Sampler]:
+    """rl_zoo3's ``-optimize`` samplers, by algorithm name (typed: mypy infers one rl_zoo3 sampler's type)."""
+    return cast(dict[str, Sampler], rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER)
 
 
 def _identity_converter(sampled_params: dict[str, Any]) -> dict[str, Any]:
@@ -190,8 +179,8 @@ class MisTransferExperimentManager(ExperimentManager):
             elif value is not None and not isinstance(value, dict):
                 raise ValueError(f"{key}: expected a mapping or a 'dict(...)' string, got {value!r}")
         raw_sources = hyperparams.pop("sources", None)
+        estimator = normalize_estimator(hyperparams.get("estimator", DEFAULT_ESTIMATORS[self.algo]))
         if self.algo == "gpomdp":
-            estimator = normalize_estimator(hyperparams.get("estimator", "GPOMDP"))
             if estimator not in NO_TRANSFER_ESTIMATORS:
                 raise ValueError(
                     f"estimator: --algo gpomdp runs {' or '.join(NO_TRANSFER_ESTIMATORS)} (no transfer), got "
@@ -202,8 +191,6 @@ class MisTransferExperimentManager(ExperimentManager):
                     "sources: --algo gpomdp learns from its last batch only and would ignore source data; "
                     "remove the entry or use --algo mis_gpomdp"
                 )
-        else:
-            estimator = normalize_estimator(hyperparams.get("estimator", "PDCV"))
         hyperparams["estimator"] = estimator
         env_id = self.env_name.gym_id
         resume = self._saved_trajectories() if estimator in TRANSFER_ESTIMATORS else None
@@ -225,6 +212,25 @@ class MisTransferExperimentManager(ExperimentManager):
     def create_callbacks(self) -> None:
         super().create_callbacks()
         self.callbacks = [_ProgressBar() if type(callback) is ProgressBarCallback else callback for callback in self.callbacks]
+
+    # -- hyperparameter search ----------------------------------------------------------------------------------
+
+    def hyperparameters_optimization(self) -> None:
+        if not self._mistransfer:
+            super().hyperparameters_optimization()
+            return
+        # rl_zoo3's samplers see only the trial: bind this study's configured hyperparameters, so that every
+        # sampled configuration is valid for the configured estimator (see sb3_mistransfer.zoo.search_space)
+        samplers = _samplers()
+        registered = samplers[self.algo]
+        samplers[self.algo] = make_sampler(self.algo, self._hyperparams)
+        if self.verbose > 0:
+            ranges = search_ranges(self.algo, self._hyperparams)
+            print("Search space: " + ", ".join(f"{name} in [{low:g}, {high:g}]" for name, (low, high, _) in ranges.items()))
+        try:
+            super().hyperparameters_optimization()
+        finally:
+            samplers[self.algo] = registered
 
     # -- saving -------------------------------------------------------------------------------------------------
 
@@ -251,7 +257,8 @@ def register() -> None:
     # train, enjoy, exp_manager, record_video and push_to_hub import this same dict object; rebind defensively
     for module in (rl_zoo3, rl_zoo3.train, rl_zoo3.exp_manager):
         module.ALGOS = algos  # type: ignore[attr-defined]
-    rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER.update(mis_gpomdp=sample_mis_gpomdp_params, gpomdp=sample_gpomdp_params)
+    # each study binds its configured hyperparameters (MisTransferExperimentManager); these use the defaults
+    _samplers().update({name: make_sampler(name) for name in ALGO_NAMES})
     rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER.update(mis_gpomdp=_identity_converter, gpomdp=_identity_converter)
     rl_zoo3.train.ExperimentManager = MisTransferExperimentManager  # type: ignore[misc]
 

@@ -291,10 +291,19 @@ def test_the_zoo_extra_has_tensorboard() -> None:
     assert {"tensorboard", "pyyaml", "requests"} <= extra and any(line.startswith("rl_zoo3") for line in extra)
 
 
+def test_the_zoo_and_test_extras_have_pandas() -> None:
+    # rl_zoo3 writes the report of a finished -optimize study with pandas (test_zoo_optimize runs one)
+    config = configparser.ConfigParser()
+    config.read(CONFIG_DIR.parent / "setup.cfg")
+    for name in ("zoo", "test"):
+        lines = config["options.extras_require"][name].splitlines()
+        assert "pandas" in {line.strip() for line in lines}, name
+
+
 def test_core_does_not_import_rl_zoo3() -> None:
     code = (
         "import sys, sb3_mistransfer, sb3_mistransfer.zoo, sb3_mistransfer.zoo.sources, sb3_mistransfer.train, "
-        "sb3_mistransfer.enjoy; sys.exit('rl_zoo3' in sys.modules)"
+        "sb3_mistransfer.enjoy, sb3_mistransfer.zoo.search_space; sys.exit('rl_zoo3' in sys.modules)"
     )
     environment = zoo_testing.child_environment(Path("unused"))
     assert subprocess.run([sys.executable, "-c", code], env=environment, check=False, timeout=120).returncode == 0

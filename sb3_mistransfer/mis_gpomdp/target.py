@@ -48,9 +48,9 @@ def with_default_time_limit(env: gym.Env) -> gym.Env:
     MISGPOMDP learns from whole finite episodes, so an env must end its episodes.
 
     :param env: a gymnasium env
-    :return: ``env`` itself when it has an episode limit; else ``TimeLimit(env, env.horizon)`` when the env declares
+    :return: ``env`` itself when it has an episode limit; else ``DefaultTimeLimit(env, env.horizon)`` when it declares
         a ``horizon`` attribute (the ``mistransfer/*`` envs built without ``gym.make``), else
-        ``TimeLimit(env, DEFAULT_HORIZON)`` with a warning. A ``Monitor`` stays outermost, so that it sees the
+        ``DefaultTimeLimit(env, DEFAULT_HORIZON)`` with a warning. A ``Monitor`` stays outermost, so that it sees the
         truncations.
     """
     if episode_limit(env) is not None:
@@ -68,11 +68,25 @@ def with_default_time_limit(env: gym.Env) -> gym.Env:
     return _add_time_limit(env, DEFAULT_HORIZON)
 
 
+class DefaultTimeLimit(TimeLimit):
+    """
+    The ``TimeLimit`` MISGPOMDP adds to an env without an episode limit. Unlike gymnasium's, whose ``reset`` always
+    passes ``options=None`` on, it passes ``options`` only when they are set, as SB3's ``DummyVecEnv`` and ``Monitor``
+    do, so an env whose ``reset(seed=None)`` takes no options works here as it does with SB3's algorithms.
+    """
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        self._elapsed_steps = 0  # type: ignore[assignment]  # gymnasium types it None until a reset
+        if options is None:
+            return self.env.reset(seed=seed)
+        return self.env.reset(seed=seed, options=options)
+
+
 def _add_time_limit(env: gym.Env, limit: int) -> gym.Env:
     if isinstance(env, Monitor):
-        env.env = TimeLimit(env.env, limit)  # under the Monitor, which must see the truncated episodes end
+        env.env = DefaultTimeLimit(env.env, limit)  # under the Monitor, which must see the truncated episodes end
         return env
-    return TimeLimit(env, limit)
+    return DefaultTimeLimit(env, limit)
 
 
 def with_default_time_limits(env: VecEnv) -> None:

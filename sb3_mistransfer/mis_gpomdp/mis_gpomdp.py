@@ -1,9 +1,11 @@
 """MISGPOMDP: GPOMDP-style policy gradient that reuses trajectories of other tasks and policies through MIS."""
 
+import io
 import math
 import os
+import pathlib
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from functools import partial
 from typing import Any, ClassVar, TypeVar
 
@@ -130,6 +132,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"LinearPolicy": LinearPolicy}
     policy: LinearPolicy  # type: ignore[assignment]
+    #: trajectories the model held when it was last saved (the zip records it; 0 before any save)
+    _saved_dataset_size: int = 0
 
     def __init__(
         self,
@@ -246,6 +250,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.target_model_estimator: ModelEstimator | None = None
         self._estimated_source_models: dict[str, TransitionModel] = {}
         if self.env is not None:
+            self._warn_if_saved_data_is_left_out(stacklevel=4)  # (through load())
             self._build_buffer(self._source_datasets())
 
     def set_random_seed(self, seed: int | None = None) -> None:
@@ -397,6 +402,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._mid_episode = None
         if self.trajectory_buffer is None:
             # Built without an env (e.g. ``load(path, sources=...)`` without env): the sources were not added yet.
+            self._warn_if_saved_data_is_left_out(stacklevel=3)
             self._build_buffer(self._source_datasets())
             return
         target = describe_target(self.env, self.horizon)  # type: ignore[arg-type]
@@ -404,6 +410,22 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self._build_buffer([])
         elif target.key != self.trajectory_buffer.target_key or self.trajectory_buffer.horizon != target.horizon:
             self._build_buffer([self.dataset()] if self.dataset_size() else [])
+
+    def _warn_if_saved_data_is_left_out(self, stacklevel: int) -> None:
+        """
+        A loaded model builds its buffer from ``sources`` only: the zip holds no trajectories. Say so when the saved
+        model held some that a transfer estimator would have reused and no ``sources`` were given.
+
+        :param stacklevel: the warning's, so that it points at the user's ``load`` or ``set_env`` call
+        """
+        if self.sources is None and self._saved_dataset_size > 0 and self.is_transfer:
+            warnings.warn(
+                f"the saved model held {self._saved_dataset_size} trajectories (sources and past target batches), which "
+                "its zip does not contain, and no sources were given: this model starts from an empty buffer. To go "
+                "on with them, save them with model.save_dataset(file) and load with "
+                "MISGPOMDP.load(path, env=..., sources=file), or call model.load_dataset(file)",
+                stacklevel=stacklevel,
+            )
 
     # -- data ---------------------------------------------------------------------------------------------------
 
@@ -716,6 +738,23 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self._budget_steps = None
         callback.on_training_end()
         return self
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        SB3's ``save``: configuration, policy and optimizer state, without the trajectories (``save_dataset`` saves
+        them). The zip records how many the model held, so that ``load`` without ``sources`` can warn.
+
+        :param path: file path or file-like object
+        :param exclude: attributes not to save, on top of the default ones
+        :param include: attributes to save that would be excluded by default
+        """
+        self._saved_dataset_size = self.dataset_size()
+        super().save(path, exclude=exclude, include=include)
 
     def _excluded_save_params(self) -> list[str]:
         # Datasets and fitted objects stay out of the zip: save_dataset() / load(..., sources=...) handle data.

@@ -7,8 +7,10 @@ Benchmark: the cost of simulation around the estimators, against a bare Python l
    with 1 copy and with 10 copies (``n_envs >= n_0``: the whole batch in one array pass per time step).
 2. ``collect_dataset`` on the paper's source sets against the same episodes stepped by hand (target: at least 5x
    faster): LQG 5 tasks x 8 gains x 20 episodes, cart-pole 5 tasks x 10 policies x 10 episodes (T = 200), minigolf
-   5 tasks x 10 policies x 40 episodes; and against collect_dataset's own per-episode loop (the one used for envs
-   without a batched version, and before batched simulation existed).
+   5 tasks x 10 policies x 40 episodes, and a small set (cart-pole 2 tasks x the config's first 3 policies x 10
+   episodes: few copies, short episodes and a long tail, where the fixed cost of a vectorised step weighs most); and
+   against collect_dataset's own per-episode loop (the one used for envs without a batched version, and before
+   batched simulation existed).
 
 Each variant runs once per round, ``--repeats`` rounds; times are the minimum over rounds and ratios the median
 over rounds of the ratio within a round (the machine is shared: a load burst slows every variant of a round).
@@ -16,6 +18,7 @@ Run from the repository root:
 
     python benchmarks/rollouts.py                        # this checkout
     python benchmarks/rollouts.py --root ../other-tree   # another checkout (variants it lacks are skipped)
+    python benchmarks/rollouts.py --parts collect        # only part 2
 """
 
 import argparse
@@ -32,6 +35,7 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--root", default=str(Path(__file__).resolve().parents[1]), help="checkout to benchmark")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads (set before numpy is imported)")
+    parser.add_argument("--parts", nargs="+", choices=("learn", "collect"), default=["learn", "collect"])
     return parser.parse_args()
 
 
@@ -181,10 +185,13 @@ def source_sets() -> dict[str, tuple[str, list[dict[str, Any]], list[list[float]
     lqg_gains = [[-0.1 * k] for k in range(1, 9)]
     cartpole_gains = [(k / 10 * np.array([0.1, 0.5, 3.0, 1.0])).tolist() for k in range(1, 11)]
     minigolf_gains = [(k / 10 * np.array([0.734, 11.801, -12.044, 5.670])).tolist() for k in range(1, 11)]
+    small_gains = cartpole_gains[:3]
     return {
         "LQG (5 x 8 x 20)": (LQG, lqg_tasks, lqg_gains, 20, None, identity),
         "cart-pole (5 x 10 x 10, T=200)": (CARTPOLE, cartpole_tasks, cartpole_gains, 10, None, identity),
         "minigolf (5 x 10 x 40)": (MINIGOLF, minigolf_tasks, minigolf_gains, 40, MINIGOLF_POLICY, cubic),
+        # the config's first three gains: episodes of ~40, ~55 and ~125 steps, a long tail with few copies running
+        "small cart-pole (2 x 3 x 10)": (CARTPOLE, cartpole_tasks[:2], small_gains, 10, None, identity),
     }
 
 
@@ -225,17 +232,18 @@ def benchmark_collect(repeats: int) -> dict[str, float]:
 
 def main() -> None:
     print(f"checkout: {Path(ARGS.root).resolve()}   repeats: {ARGS.repeats}   BLAS threads: {ARGS.threads}")
-    ratios = benchmark_learn(ARGS.repeats)
-    speedups = benchmark_collect(ARGS.repeats)
+    ratios = benchmark_learn(ARGS.repeats) if "learn" in ARGS.parts else {}
+    speedups = benchmark_collect(ARGS.repeats) if "collect" in ARGS.parts else {}
     print("\nTargets")
-    single = ratios["learn(env id)"]
-    line = f"   learn() with a single env <= 1.3x the bare loop: {single:.2f}x with the env id"
-    if "learn(make_vec_env, 1 copy)" in ratios:
-        line += f" ({ratios['learn(make_vec_env, 1 copy)']:.2f}x with make_vec_env)"
-    print(f"{line}  -> {'met' if single <= 1.3 else 'NOT met'}")
-    rollouts = ratios["rollouts only (env id)"]
-    verdict = "met" if rollouts <= 1.3 else "NOT met"
-    print(f"   the rollouts alone (learn() without train() and storing): {rollouts:.2f}x -> {verdict}")
+    if ratios:
+        single = ratios["learn(env id)"]
+        line = f"   learn() with a single env <= 1.3x the bare loop: {single:.2f}x with the env id"
+        if "learn(make_vec_env, 1 copy)" in ratios:
+            line += f" ({ratios['learn(make_vec_env, 1 copy)']:.2f}x with make_vec_env)"
+        print(f"{line}  -> {'met' if single <= 1.3 else 'NOT met'}")
+        rollouts = ratios["rollouts only (env id)"]
+        verdict = "met" if rollouts <= 1.3 else "NOT met"
+        print(f"   the rollouts alone (learn() without train() and storing): {rollouts:.2f}x -> {verdict}")
     for name, speedup in speedups.items():
         verdict = "met" if speedup >= 5 else "NOT met"
         print(f"   collect_dataset >= 5x faster than the bare loop, {name}: {speedup:.1f}x -> {verdict}")

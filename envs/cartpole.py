@@ -18,7 +18,8 @@ Dirac), so the resulting importance weights are a heuristic kept only for compar
 """
 
 import math
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -63,6 +64,7 @@ class CartPoleModel(TransitionModel):
     masspole = 0.1
     force_mag = 30.0
     tau = 0.02
+    row_parameters: ClassVar[Mapping[str, str]] = {"masscart": "masscart", "length": "length"}
 
     def __init__(
         self, masscart: float = 1.0, length: float = 0.5, noise_std: float = 0.05, pseudo_likelihood_std: float | None = None

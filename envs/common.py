@@ -11,7 +11,8 @@
 import abc
 import copy
 import math
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -107,6 +108,11 @@ class TransitionModel(abc.ABC):
     :param act_dim: action dimension
     """
 
+    #: task parameters (``task`` key -> attribute) that :meth:`sample` also takes as an array with one value per
+    #: batch row (shape ``(N, *shape of the parameter)``), so that one call steps rows of several tasks that differ
+    #: only in these (:class:`envs.vec_env.FirstEpisodes`); the arithmetic of ``sample`` must broadcast them row-wise
+    row_parameters: ClassVar[Mapping[str, str]] = {}
+
     def __init__(self, obs_dim: int, act_dim: int) -> None:
         self.obs_dim = obs_dim
         self.act_dim = act_dim
@@ -196,6 +202,9 @@ class MisTransferEnv(gym.Env[np.ndarray, np.ndarray]):
     default_horizon: int = 20
     #: noise family that estimated models of this env should use (``None``: additive Gaussian)
     transition_noise: str | None = None
+    #: the env's own task parameters (``task`` key -> attribute) that :meth:`reward_fn` and :meth:`is_terminal` also
+    #: take as arrays with one value per batch row (see ``TransitionModel.row_parameters``)
+    row_parameters: ClassVar[Mapping[str, str]] = {}
 
     observation_space: spaces.Box
     action_space: spaces.Box

@@ -6,7 +6,8 @@ Dynamics: ``s' = clip(A s + B clip(a, ±max_action) + eps, ±max_state)`` compon
 reward ``-(sᵀ Q s + āᵀ R ā)``; ``s_0 ~ U[-initial_state_bound, initial_state_bound]^n``; never terminates.
 """
 
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.linalg
@@ -48,6 +49,8 @@ class LQRModel(TransitionModel):
     :param max_state: state bound (componentwise clipping of ``s'``)
     :param max_action: action bound (componentwise clipping of ``a``)
     """
+
+    row_parameters: ClassVar[Mapping[str, str]] = {"A": "_A", "B": "_B"}
 
     def __init__(self, A: Any, B: Any, noise_std: float = 0.3, max_state: float = 10.0, max_action: float = 8.0) -> None:
         a_mat = check_matrix("A", A, (None, None))
@@ -192,6 +195,7 @@ class LQREnv(MisTransferEnv):
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012
     gamma = 0.99
     default_horizon = 20
+    row_parameters: ClassVar[Mapping[str, str]] = {"Q": "Q", "R": "R"}
     transition_model: LQRModel
 
     def __init__(

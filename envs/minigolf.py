@@ -11,7 +11,8 @@ the same for every task (sources and target must share one observation space); a
 """
 
 import math
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -53,6 +54,8 @@ class MinigolfModel(TransitionModel):
     :param friction: rolling friction ``rho`` (> 0)
     :param noise_std: std ``sigma`` of the (truncated) relative speed noise (>= 0)
     """
+
+    row_parameters: ClassVar[Mapping[str, str]] = {"putter_length": "putter_length", "friction": "friction"}
 
     def __init__(self, putter_length: float = 1.0, friction: float = 0.131, noise_std: float = 0.3) -> None:
         super().__init__(obs_dim=1, act_dim=1)
@@ -154,6 +157,7 @@ class MinigolfEnv(MisTransferEnv):
     #: noise family for estimated models of this env: ``sqrt(x - x')`` is its mean times ``1 + eps`` (not additive
     #: Gaussian noise on ``x'``); ``sb3_mistransfer`` estimators read it to pick their likelihood
     transition_noise = "minigolf"
+    row_parameters: ClassVar[Mapping[str, str]] = {"hole_size": "hole_size"}
     transition_model: MinigolfModel
 
     def __init__(

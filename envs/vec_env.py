@@ -17,6 +17,8 @@ different integers, share a stream (SB3's ``seed + i`` would make ``seed(0)`` an
 ``n_envs - 1`` streams).
 """
 
+import copy
+import itertools
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -87,6 +89,38 @@ def copy_seeds(seed: int | np.random.SeedSequence | None, n: int) -> list[int]:
         low, high = (int(word) for word in child.generate_state(2, np.uint64))
         seeds.append(low | (high << 64))
     return seeds
+
+
+def _layout(env: gym.Env) -> tuple[Any, ...]:
+    return env.observation_space.shape, env.observation_space.dtype, env.action_space.shape
+
+
+def step_rows(
+    task: MisTransferEnv, states: np.ndarray, actions: np.ndarray, streams: CopyStreams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    One step of a batch of copies of a task, with the task's vectorised pieces (what ``env.step`` runs on one row).
+
+    :param task: the unwrapped env of the task
+    :param states: ``(n, obs_dim)`` float64 states
+    :param actions: ``(n, action_dim)`` float64 actions (the dynamics clip them)
+    :param streams: one generator per row
+    :return: next states ``(n, obs_dim)``, float64 rewards ``(n,)`` and terminal flags ``(n,)``
+    """
+    next_states = task.transition_model.sample(states, actions, streams)
+    rewards = np.asarray(task.reward_fn(states, actions, next_states), dtype=np.float64)
+    return next_states, rewards, np.asarray(task.is_terminal(next_states), dtype=bool)
+
+
+def _flat_actions(actions: Any, n: int, action_dim: int, action_shape: Any) -> np.ndarray:
+    flat = np.asarray(actions, dtype=np.float64)
+    if flat.size != n * action_dim or flat.shape[0] != n:
+        raise ValueError(f"actions must have shape ({n}, *{action_shape}), got {flat.shape}")
+    flat = flat.reshape(n, action_dim)
+    if not np.isfinite(flat).all():
+        bad = np.flatnonzero(~np.isfinite(flat).all(axis=1)).tolist()
+        raise ValueError(f"actions must be finite; copies {bad} got {flat[bad].tolist()}")
+    return flat
 
 
 class MisTransferVecEnv(VecEnv):
@@ -184,17 +218,9 @@ class MisTransferVecEnv(VecEnv):
         if self._states is None or self._streams is None:
             raise RuntimeError("Call reset() before step()")
         n, u = self.num_envs, self._unwrapped
-        actions = np.asarray(self._actions, dtype=np.float64)
-        if actions.size != n * self._action_dim or actions.shape[0] != n:
-            raise ValueError(f"actions must have shape ({n}, *{self.action_space.shape}), got {actions.shape}")
-        actions = actions.reshape(n, self._action_dim)
-        if not np.isfinite(actions).all():
-            bad = np.flatnonzero(~np.isfinite(actions).all(axis=1)).tolist()
-            raise ValueError(f"actions must be finite; copies {bad} got {actions[bad].tolist()}")
+        actions = _flat_actions(self._actions, n, self._action_dim, self.action_space.shape)
         states = self._states
-        next_states = u.transition_model.sample(states, actions, self._streams)
-        rewards = np.asarray(u.reward_fn(states, actions, next_states), dtype=np.float64)
-        terminated = np.asarray(u.is_terminal(next_states), dtype=bool)
+        next_states, rewards, terminated = step_rows(u, states, actions, self._streams)
         self._elapsed += 1
         if self.max_episode_steps is None:
             dones = terminated
@@ -323,6 +349,187 @@ class MisTransferVecEnv(VecEnv):
 
     def __repr__(self) -> str:
         return f"MisTransferVecEnv({self.env_id!r}, n_envs={self.num_envs}, task={self.task_kwargs!r})"
+
+
+class _TaskGroup:
+    """
+    Tasks of one env that differ only in declared row parameters (``row_parameters`` of the env and of its
+    transition model): one call of the vectorised pieces steps rows of all of them, with each row's task parameters.
+
+    :param tasks: the unwrapped envs of the tasks
+    :param counts: rows of each task, in order
+    """
+
+    def __init__(self, tasks: Sequence[MisTransferEnv], counts: Sequence[int]) -> None:
+        first = tasks[0]
+        self._env = first
+        self._row_attributes: list[tuple[Any, str, np.ndarray]] = []
+        if len(tasks) > 1:
+            # private copies carry the per-row arrays; the tasks' own objects are never modified
+            self._env = copy.copy(first)
+            self._env.transition_model = copy.copy(first.transition_model)
+            for target, sources, declared in (
+                (self._env.transition_model, [t.transition_model for t in tasks], first.transition_model.row_parameters),
+                (self._env, list(tasks), first.row_parameters),
+            ):
+                for attribute in declared.values():
+                    values = np.stack([np.asarray(getattr(source, attribute), dtype=np.float64) for source in sources])
+                    self._row_attributes.append((target, attribute, np.repeat(values, counts, axis=0)))
+
+    @staticmethod
+    def shared_parameters(task: MisTransferEnv) -> dict[str, Any]:
+        """:return: the task parameters that must be equal for tasks to step in one call (all but the row ones)."""
+        rows = {*task.transition_model.row_parameters, *task.row_parameters}
+        return {key: value for key, value in task.task.items() if key not in rows}
+
+    @staticmethod
+    def partition(tasks: Sequence[MisTransferEnv]) -> list[list[int]]:
+        """:return: the indices of the tasks, grouped by equal :meth:`shared_parameters` (first appearance order)."""
+        groups: list[tuple[dict[str, Any], list[int]]] = []
+        for k, task in enumerate(tasks):
+            shared = _TaskGroup.shared_parameters(task)
+            match = next((members for parameters, members in groups if parameters == shared), None)
+            if match is None:
+                groups.append((shared, [k]))
+            else:
+                match.append(k)
+        return [members for _, members in groups]
+
+    def step(self, rows: np.ndarray, states: np.ndarray, actions: np.ndarray, streams: CopyStreams) -> tuple[np.ndarray, ...]:
+        """:func:`step_rows` of the group's rows ``rows`` (indices into the group's rows)."""
+        for target, attribute, values in self._row_attributes:
+            setattr(target, attribute, values[rows])
+        return step_rows(self._env, states, actions, streams)
+
+
+class FirstEpisodes:
+    """
+    The first episode of every copy of several tasks of one ``mistransfer/*`` env, simulated as one batch: what
+    collecting a dataset needs, in one pass per time step whatever the number of tasks.
+
+    The copies are rows, task by task (task ``k`` owns the rows ``rows[k]``). Copy ``i`` of task ``k`` draws from
+    the generator ``np_random(copy_seeds(seeds[k], copies[k])[i])`` and steps with task ``k``'s own transition
+    model, reward and termination (:func:`step_rows`), so until its episode ends it replays copy ``i`` of
+    ``make_vec_env(env_id, copies[k], seeds[k], **tasks[k])``, and the single env reset with that seed, step for
+    step: same observations (in the observation dtype), rewards, terminal states and time-limit truncations. A copy
+    whose episode ended is not stepped again (no auto-reset). Tasks that differ only in the parameters the env
+    declares as ``row_parameters`` (e.g. the cart-pole's mass and pole length) step in one call of the vectorised
+    pieces, each row with its own task's values; other tasks step in one call per group of equal parameters.
+
+    :param env_id: a registered ``mistransfer/*`` id
+    :param tasks: ``gym.make`` keyword arguments of each task (``max_episode_steps`` allowed)
+    :param copies: number of copies of each task
+    :param seeds: seed of each task's copies (an integer, a ``SeedSequence`` or None for fresh entropy), as
+        ``MisTransferVecEnv.seed`` takes it
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        tasks: Sequence[Mapping[str, Any]],
+        copies: Sequence[int],
+        seeds: Sequence[int | np.random.SeedSequence | None],
+    ) -> None:
+        if len(tasks) == 0 or not len(tasks) == len(copies) == len(seeds):
+            raise ValueError(f"tasks, copies and seeds need one entry per task, got {len(tasks)}, {len(copies)}, {len(seeds)}")
+        counts = [int(n) for n in copies]
+        if any(n < 1 for n in counts):
+            raise ValueError(f"copies must be positive integers, got {list(copies)}")
+        self.tasks: list[MisTransferEnv] = []
+        limits, lows, highs = [], [], []
+        for k, task in enumerate(tasks):
+            env = gym.make(env_id, **dict(task))
+            try:
+                problem = batching_problem(env)
+                if problem is not None:
+                    raise ValueError(f"{env_id} has no batched version: {problem}")
+                if k == 0:
+                    self.observation_space, self.action_space = env.observation_space, env.action_space
+                elif _layout(env) != (self.observation_space.shape, self.observation_space.dtype, self.action_space.shape):
+                    raise ValueError(
+                        f"tasks[{k}] of {env_id} has the spaces {env.observation_space} / {env.action_space} and tasks[0] "
+                        f"{self.observation_space} / {self.action_space}: one batch needs the same shapes and dtype"
+                    )
+                self.tasks.append(env.unwrapped)  # type: ignore[arg-type]
+                limit = _time_limit(env)
+                limits.append(np.iinfo(np.int64).max if limit is None else limit)
+                lows.append(np.asarray(env.action_space.low, dtype=np.float64).reshape(-1))  # type: ignore[attr-defined]
+                highs.append(np.asarray(env.action_space.high, dtype=np.float64).reshape(-1))  # type: ignore[attr-defined]
+            finally:
+                env.close()
+        starts = np.cumsum([0, *counts])
+        #: the rows of each task
+        self.rows = [slice(int(a), int(b)) for a, b in itertools.pairwise(starts)]
+        self.n = int(starts[-1])
+        #: the action bounds of each row's task, ``(n, action_dim)`` (to clip actions as for the single env)
+        self.action_low, self.action_high = (np.repeat(np.stack(b), counts, axis=0) for b in (lows, highs))
+        self._obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
+        self._action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+        self._limits = np.repeat(np.asarray(limits, dtype=np.int64), counts)
+        self._generators = [[np_random(s)[0] for s in copy_seeds(seed, n)] for seed, n in zip(seeds, counts, strict=True)]
+        self._states = np.zeros((self.n, self._obs_dim))
+        self._elapsed = np.zeros(self.n, dtype=np.int64)
+        #: which copies are still in their first episode
+        self.running = np.zeros(self.n, dtype=bool)
+        self._started = False
+        # (group, its rows, their generators): the tasks of a group step in one call
+        self._groups = [
+            (
+                _TaskGroup([self.tasks[k] for k in group], [counts[k] for k in group]),
+                np.concatenate([np.arange(self.rows[k].start, self.rows[k].stop) for k in group]),
+                [generator for k in group for generator in self._generators[k]],
+            )
+            for group in _TaskGroup.partition(self.tasks)
+        ]
+
+    def reset(self) -> np.ndarray:
+        """
+        Draw every copy's initial state (once: each copy runs one episode).
+
+        :return: ``(n, obs_dim)`` observations as the env returns them (in its dtype), as float64
+        """
+        if self._started:
+            raise RuntimeError("FirstEpisodes runs one episode per copy: reset() is called once, before step()")
+        self._started = True
+        for task, rows, generators in zip(self.tasks, self.rows, self._generators, strict=True):
+            states = task.initial_states(len(generators), CopyStreams(generators))
+            self._states[rows] = np.asarray(states, dtype=np.float64).reshape(len(generators), -1)
+        self.running[:] = True
+        return self._observations(self._states)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Step the copies still running (the other rows of ``actions`` are ignored).
+
+        :param actions: ``(n, *action_shape)`` actions, as the single env takes them (the dynamics clip them)
+        :return: next observations ``(n, obs_dim)`` (in the observation dtype, as float64), rewards ``(n,)``,
+            ``terminated`` (a terminal state) and ``truncated`` (the time limit, not a terminal state, ended the
+            episode) ``(n,)``; set for the rows that were running, zero elsewhere. The copies whose episode ended
+            are no longer :attr:`running`.
+        """
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        flat = _flat_actions(actions, self.n, self._action_dim, self.action_space.shape)
+        stepped = np.flatnonzero(self.running)
+        rewards, terminated = np.zeros(self.n), np.zeros(self.n, dtype=bool)
+        for group, rows, generators in self._groups:
+            active = np.flatnonzero(self.running[rows])
+            if active.size == 0:
+                continue
+            index = rows[active]
+            streams = CopyStreams([generators[i] for i in active])
+            self._states[index], rewards[index], terminated[index] = group.step(
+                active, self._states[index], flat[index], streams
+            )
+        next_obs = np.zeros((self.n, self._obs_dim))
+        next_obs[stepped] = self._observations(self._states[stepped])
+        self._elapsed[stepped] += 1
+        truncated = self.running & ~terminated & (self._elapsed >= self._limits)
+        self.running &= ~(terminated | truncated)
+        return next_obs, rewards, terminated, truncated
+
+    def _observations(self, states: np.ndarray) -> np.ndarray:
+        return states.astype(self.observation_space.dtype).astype(np.float64)
 
 
 def make_vec_env(

@@ -15,14 +15,14 @@ import math
 import os
 import zipfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from envs.vec_env import MisTransferVecEnv, batching_problem
+from envs.vec_env import FirstEpisodes, batching_problem
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily, density_family
 from sb3_mistransfer.common.tasks import env_identity
@@ -506,6 +506,10 @@ class _EpisodeBlock:
     terminated: np.ndarray
     truncated: np.ndarray
 
+    def select(self, rows: slice) -> "_EpisodeBlock":
+        """:return: the block of the given rows (views)."""
+        return _EpisodeBlock(*(getattr(self, f.name)[rows] for f in fields(self)))
+
     @classmethod
     def empty(cls, n: int, horizon: int, obs_dim: int, action_dim: int) -> "_EpisodeBlock":
         return cls(
@@ -533,14 +537,16 @@ def collect_dataset(
 
     Each pair becomes one component. Episodes are generated in the real environment ``gym.make(env_id, **task)``
     with actions sampled from the behaviour policy's density (clipped to the action space for the env, stored
-    unclipped). When the env has a batched version (every ``mistransfer/*`` id, see :mod:`envs.vec_env`), all
-    episodes of a task run at once as the copies of one :class:`envs.vec_env.MisTransferVecEnv`: same transitions,
-    one array operation per time step.
+    unclipped). When the env has a batched version (every ``mistransfer/*`` id, see :mod:`envs.vec_env`), the
+    episodes of every (task, policy) pair run at once, as the copies of one :class:`envs.vec_env.FirstEpisodes`:
+    the same transitions as ``gym.make(env_id, **task)``, one pass over all tasks per time step.
 
     Seeding: task ``k`` gets child ``k`` of ``SeedSequence(seed)``, spawned into an env stream and a policy stream.
     Batched: the episodes of the task are copies ``i = p * episodes_per_pair + e`` (policy ``p``, episode ``e``)
     seeded from the env stream (copy ``i`` is reset with ``envs.vec_env.copy_seeds(env_stream, n)[i]``) and one
-    generator of the policy stream draws every copy's action noise. Otherwise policy ``p`` gets child ``p`` of each
+    generator of the policy stream draws every copy's action noise (one ``(n, action_dim)`` draw per step while any
+    episode of the task runs), so the data are those of one ``envs.make_vec_env(env_id, n, env_stream, **task)`` per
+    task, whichever tasks share the pass. Otherwise policy ``p`` gets child ``p`` of each
     stream: its episodes run one after the other in one env reset with that env seed, its actions drawn from that
     policy generator. The dataset is reproducible and no two generators share a stream.
 
@@ -571,8 +577,9 @@ def collect_dataset(
     if params.ndim != 2 or params.shape[0] == 0 or not np.all(np.isfinite(params)):
         raise ValueError(f"policy_params must be a non-empty 2-D array of finite values, got shape {params.shape}")
     task_seeds = np.random.SeedSequence(seed).spawn(len(tasks))
-    blocks: list[_EpisodeBlock] = []
+    blocks: dict[int, _EpisodeBlock] = {}
     components: list[Component] = []
+    batched: list[_BatchedTask] = []
     for k, task in enumerate(tasks):
         make_kwargs = dict(task)
         env = gym.make(env_id, **make_kwargs)
@@ -592,14 +599,11 @@ def collect_dataset(
             recorded_task = env_identity(env)[1]
             env_seed, policy_seed = task_seeds[k].spawn(2)
             if batching_problem(env) is None:
-                block = _collect_batched(
-                    env_id, make_kwargs, horizon, family, params, episodes_per_pair, env_seed, policy_seed
-                )
+                batched.append(_BatchedTask(k, make_kwargs, horizon, family, env_seed, policy_seed))
             else:
-                block = _collect_sequential(env, horizon, family, params, episodes_per_pair, env_seed, policy_seed)
+                blocks[k] = _collect_sequential(env, horizon, family, params, episodes_per_pair, env_seed, policy_seed)
         finally:
             env.close()
-        blocks.append(block)
         for theta in params:
             components.append(
                 Component(
@@ -612,57 +616,63 @@ def collect_dataset(
                     info={"max_episode_steps": horizon},
                 )
             )
-    return _assemble(blocks, components, episodes_per_pair)
+    if batched:
+        blocks.update(_collect_batched(env_id, batched, params, episodes_per_pair))
+    return _assemble([blocks[k] for k in range(len(tasks))], components, episodes_per_pair)
+
+
+@dataclass
+class _BatchedTask:
+    """A task whose episodes run in the batched pass, with its seeds."""
+
+    index: int
+    make_kwargs: dict[str, Any]
+    horizon: int
+    family: LinearGaussianFamily
+    env_seed: np.random.SeedSequence
+    policy_seed: np.random.SeedSequence
 
 
 def _collect_batched(
-    env_id: str,
-    task: dict[str, Any],
-    horizon: int,
-    family: LinearGaussianFamily,
-    params: np.ndarray,
-    episodes_per_pair: int,
-    env_seed: np.random.SeedSequence,
-    policy_seed: np.random.SeedSequence,
-) -> _EpisodeBlock:
-    """The first episode of every copy of one batched VecEnv: copy ``p * episodes_per_pair + e`` runs policy ``p``."""
+    env_id: str, tasks: list[_BatchedTask], params: np.ndarray, episodes_per_pair: int
+) -> dict[int, _EpisodeBlock]:
+    """
+    The episodes of every (task, policy) pair in one batched simulation (:class:`envs.vec_env.FirstEpisodes`): copy
+    ``p * episodes_per_pair + e`` of a task runs policy ``p``; each time step samples every task's actions with its
+    own policy generator (one ``(n, action_dim)`` draw per task while any of its episodes runs) and steps every
+    running copy of every task.
+    """
     n = params.shape[0] * episodes_per_pair
-    venv = MisTransferVecEnv(env_id, n, task, monitor=False)
-    try:
-        venv.seed(env_seed)
-        rng = np.random.default_rng(policy_seed)
-        thetas = np.repeat(params, episodes_per_pair, axis=0)
-        low, high = venv.action_space.low, venv.action_space.high  # type: ignore[attr-defined]
-        action_shape: tuple[int, ...] = tuple(venv.action_space.shape or ())
-        block = _EpisodeBlock.empty(n, horizon, family.feature_map.obs_dim, family.action_dim)
-        obs = np.asarray(venv.reset(), dtype=np.float64).reshape(n, -1)
-        running = np.ones(n, dtype=bool)
-        for t in range(horizon):
-            actions = family.sample_per_row(thetas, obs, rng)
-            new_obs, rewards, dones, infos = venv.step(np.clip(actions, low, high).reshape((n, *action_shape)))
-            flat_new = np.asarray(new_obs, dtype=np.float64).reshape(n, -1)
-            rows = np.flatnonzero(running)
-            next_obs = flat_new[rows]
-            for j in np.flatnonzero(dones[rows]):
-                next_obs[j] = np.asarray(infos[rows[j]]["terminal_observation"], dtype=np.float64).reshape(-1)
-            block.observations[rows, t] = obs[rows]
-            block.actions[rows, t] = actions[rows]
-            block.rewards[rows, t] = rewards[rows]
-            block.next_observations[rows, t] = next_obs
-            block.lengths[rows] += 1
-            ended = rows[dones[rows]]
-            truncated = np.array([bool(infos[i]["TimeLimit.truncated"]) for i in ended], dtype=bool)
-            block.truncated[ended] = truncated
-            block.terminated[ended] = ~truncated
-            running[ended] = False
-            if not running.any():
-                break
-            obs = flat_new
-    finally:
-        venv.close()
-    if running.any():  # cannot happen: the time limit ends every episode by ``horizon``
-        raise RuntimeError(f"{int(running.sum())} episodes did not end within the horizon {horizon}")
-    return block
+    family = tasks[0].family  # the same for every task of the env (its spaces are)
+    simulation = FirstEpisodes(env_id, [t.make_kwargs for t in tasks], [n] * len(tasks), [t.env_seed for t in tasks])
+    rngs = [np.random.default_rng(t.policy_seed) for t in tasks]
+    thetas = np.repeat(params, episodes_per_pair, axis=0)
+    horizon = max(t.horizon for t in tasks)
+    total = simulation.n
+    block = _EpisodeBlock.empty(total, horizon, family.feature_map.obs_dim, family.action_dim)
+    action_shape: tuple[int, ...] = tuple(simulation.action_space.shape or ())
+    obs = simulation.reset()
+    actions = np.zeros((total, family.action_dim))
+    for t in range(horizon):
+        rows = np.flatnonzero(simulation.running)
+        for rng, task_rows in zip(rngs, simulation.rows, strict=True):
+            if simulation.running[task_rows].any():
+                actions[task_rows] = family.sample_per_row(thetas, obs[task_rows], rng)
+        clipped = np.clip(actions, simulation.action_low, simulation.action_high).reshape((total, *action_shape))
+        next_obs, rewards, terminated, truncated = simulation.step(clipped)
+        block.observations[rows, t] = obs[rows]
+        block.actions[rows, t] = actions[rows]
+        block.rewards[rows, t] = rewards[rows]
+        block.next_observations[rows, t] = next_obs[rows]
+        block.lengths[rows] += 1
+        block.terminated[rows] = terminated[rows]
+        block.truncated[rows] = truncated[rows]
+        if not simulation.running.any():
+            break
+        obs[rows] = next_obs[rows]
+    if simulation.running.any():  # cannot happen: the time limit ends every episode by its task's horizon
+        raise RuntimeError(f"{int(simulation.running.sum())} episodes did not end within the horizon {horizon}")
+    return {task.index: block.select(rows) for task, rows in zip(tasks, simulation.rows, strict=True)}
 
 
 def _collect_sequential(

@@ -654,22 +654,22 @@ def _collect_batched(
     obs = simulation.reset()
     actions = np.zeros((total, family.action_dim))
     for t in range(horizon):
-        rows = np.flatnonzero(simulation.running)
+        running = simulation.running.copy()
         for rng, task_rows in zip(rngs, simulation.rows, strict=True):
-            if simulation.running[task_rows].any():
+            if running[task_rows].any():
                 actions[task_rows] = family.sample_per_row(thetas, obs[task_rows], rng)
         clipped = np.clip(actions, simulation.action_low, simulation.action_high).reshape((total, *action_shape))
-        next_obs, rewards, terminated, truncated = simulation.step(clipped)
-        block.observations[rows, t] = obs[rows]
-        block.actions[rows, t] = actions[rows]
-        block.rewards[rows, t] = rewards[rows]
-        block.next_observations[rows, t] = next_obs[rows]
-        block.lengths[rows] += 1
-        block.terminated[rows] = terminated[rows]
-        block.truncated[rows] = truncated[rows]
+        # whole columns: the simulation returns zeros for the finished episodes, whose padding stays zero
+        next_obs, block.rewards[:, t], terminated, truncated = simulation.step(clipped)
+        block.observations[:, t] = np.where(running[:, None], obs, 0.0)
+        block.actions[:, t] = np.where(running[:, None], actions, 0.0)
+        block.next_observations[:, t] = next_obs
+        block.lengths += running
+        block.terminated |= terminated
+        block.truncated |= truncated
         if not simulation.running.any():
             break
-        obs[rows] = next_obs[rows]
+        obs = next_obs
     if simulation.running.any():  # cannot happen: the time limit ends every episode by its task's horizon
         raise RuntimeError(f"{int(simulation.running.sum())} episodes did not end within the horizon {horizon}")
     return {task.index: block.select(rows) for task, rows in zip(tasks, simulation.rows, strict=True)}

@@ -52,11 +52,28 @@ def mixture_log_renyi2(log_d2_per_trajectory: np.ndarray, component: np.ndarray,
     """
     log_d2 = np.asarray(log_d2_per_trajectory, dtype=np.float64)
     component = np.asarray(component, dtype=np.int64)
+    alpha = np.asarray(alpha, dtype=np.float64)
     if log_d2.shape != component.shape or log_d2.ndim != 1 or log_d2.size == 0:
         raise ValueError(f"need (n,) divergences and components, got {log_d2.shape} and {component.shape}")
-    present = np.unique(component)
-    log_components = np.array([logsumexp(log_d2[component == k]) - np.log(np.sum(component == k)) for k in present])
-    return float(-logsumexp(np.log(np.asarray(alpha, dtype=np.float64)[present]) - log_components))
+    n_components = alpha.shape[0]
+    counts = np.bincount(component, minlength=n_components)
+    present = counts > 0
+    # log-mean-exp per component, vectorised: shift by each component's largest value
+    largest = np.full(n_components, -np.inf)
+    np.maximum.at(largest, component, log_d2)
+    if np.any(np.isposinf(largest[present])):
+        return float(np.inf) if np.all(np.isposinf(largest[present])) else _without_infinite(log_d2, component, alpha)
+    sums = np.bincount(component, weights=np.exp(log_d2 - largest[component]), minlength=n_components)
+    log_components = largest[present] + np.log(sums[present]) - np.log(counts[present])
+    return float(-logsumexp(np.log(alpha[present]) - log_components))
+
+
+def _without_infinite(log_d2: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> float:
+    """The bound when some components' divergence is infinite: they contribute ``alpha_k / inf = 0``."""
+    infinite = np.zeros(alpha.shape[0], dtype=bool)
+    infinite[component[np.isposinf(log_d2)]] = True
+    keep = ~infinite[component]
+    return mixture_log_renyi2(log_d2[keep], component[keep], np.where(infinite, 0.0, alpha)) if keep.any() else float(np.inf)
 
 
 __all__ = ["gaussian_log_renyi2", "mixture_log_renyi2"]

@@ -12,15 +12,14 @@ the gradient with the chosen estimator at the current parameters:
   ``ess_min``.
 - ``offline_steps="auto"``: every step, the first included, is a line search along the optimizer's proposed step
   ``d`` on a trust bound in the spirit of POIS (Metelli et al., NeurIPS 2018),
-  ``B(theta) = J_hat(theta) - penalty * R_max * sqrt(d_2(theta) / N)``: the chosen estimator's return estimate
-  minus the maximal deviation of the stored returns from their mean times the relative standard error that the
-  exponentiated 2-Rényi divergence ``d_2`` from the behaviour mixture allows with ``N`` trajectories. ``d_2`` is
+  ``B(theta) = J_hat(theta) - penalty * sd(R) * sqrt(d_2(theta) / N)``: the importance-weighted return estimate
+  minus the standard error that the exponentiated 2-Rényi divergence ``d_2`` from the behaviour mixture predicts
+  for it with ``N`` trajectories (:class:`TrustBound`). ``d_2`` is
   computed from the policies themselves (closed form per stored state, multiplied along each trajectory and
   bounded over the mixture's components: :func:`~sb3_mistransfer.estimators.divergence.mixture_log_renyi2`), not
   from the weights, whose sample statistics look fine exactly where they are least reliable. The search tries
-  ``theta + eta d`` for ``eta = 1``, then doubles ``eta`` while the bound improves, or halves it until the bound
-  beats its value at ``theta`` (at most ``max_evaluations`` candidates); candidates below the ESS floor do not
-  count. If none improves, the step is undone and the batch ends; at most ``max_steps`` steps per batch.
+  ``theta + eta d`` for ``eta`` on the grid ``2^-6 .. 2^6`` (``max_evaluations`` = 13 candidates) and keeps the
+  best; candidates below the ESS floor do not count. If none improves, the step is undone and the batch ends; at most ``max_steps`` steps per batch.
 
 Each step costs about the estimator part of one iteration (the policy's prefix densities on the stored states, the
 estimates) plus, for ``"auto"``, the candidates of the line search; the mixture caches are never rebuilt.
@@ -35,7 +34,7 @@ import torch as th
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from sb3_mistransfer.estimators.divergence import gaussian_log_renyi2, mixture_log_renyi2
-from sb3_mistransfer.mis_gpomdp.estimation import estimate_gradient, estimate_return, importance_weights
+from sb3_mistransfer.mis_gpomdp.estimation import estimate_gradient, importance_weights
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
@@ -47,7 +46,7 @@ AUTO_MAX_STEPS = 20
 #: penalty coefficient of the trust bound (``offline_kwargs["penalty"]``)
 DEFAULT_PENALTY = 1.0
 #: candidates per line search at most (``offline_kwargs["max_evaluations"]``)
-DEFAULT_MAX_EVALUATIONS = 10
+DEFAULT_MAX_EVALUATIONS = 13
 _OFFLINE_KEYS = ("max_steps", "penalty", "max_evaluations")
 
 
@@ -109,6 +108,8 @@ class OfflineStep:
     :param accepted: whether the step was kept (else it was undone and the batch ended)
     :param step_scale: ``eta``, the multiple of the optimizer's proposed step that was kept (``"auto"``)
     :param bound: the trust bound at ``theta`` (``"auto"``)
+    :param candidate: the parameters the step led to (kept when ``accepted``); for a rejected ``"auto"`` step, the
+        optimizer's proposal
     """
 
     theta: np.ndarray
@@ -117,6 +118,7 @@ class OfflineStep:
     accepted: bool
     step_scale: float = 1.0
     bound: float = float("nan")
+    candidate: np.ndarray | None = None
 
 
 @dataclass
@@ -141,7 +143,13 @@ class OfflineTrace:
 
 class TrustBound:
     """
-    ``B(theta) = J_hat(theta) - penalty * R_max * sqrt(d_2(theta) / N)`` on the stored data (fixed during a batch).
+    ``B(theta) = J_hat(theta) - penalty * sd(R) * sqrt(d_2(theta) / N)`` on the stored data (fixed during a batch).
+
+    ``J_hat`` is the plain importance-weighted return estimate of the estimator's weights (per-decision or not; the
+    control variates of CV and PDCV reduce its variance, not its mean, and the line search compares candidates on
+    the same data, so the cheap estimate serves); ``sd(R)`` the standard deviation of the stored discounted returns.
+    ``sd(R) * sqrt(d_2 / N)`` is the standard error an importance-sampling estimate from ``N`` trajectories with
+    second moment ``d_2`` of its weights would have, so ``penalty = 1`` subtracts one predicted standard error.
 
     :param model: the learner (its buffer, estimator and policy)
     :param penalty: the penalty coefficient
@@ -152,8 +160,9 @@ class TrustBound:
         self.model = model
         self.penalty = penalty
         self.n = len(buffer)
-        returns = buffer.discounted_rewards().sum(axis=1)
-        self.return_range = float(np.max(np.abs(returns - returns.mean())))
+        self.discounted = buffer.discounted_rewards()
+        returns = self.discounted.sum(axis=1)
+        self.return_spread = float(np.std(returns))
         # Each stored step under its own behaviour policy: its mean and log-std, computed once per batch.
         self.behaviour_means = np.zeros((self.n, buffer.horizon, buffer.action_dim))
         self.behaviour_log_std = np.zeros((self.n, 1, buffer.action_dim))
@@ -164,6 +173,7 @@ class TrustBound:
         self.mask = buffer.mask
         self.component = buffer.component
         self.alpha = buffer.component_sizes / self.n
+        self.per_decision = model.estimator_settings.per_decision
 
     def log_divergence(self) -> float:
         """:return: ``log d_2`` bound from the current policy to the behaviour mixture"""
@@ -174,14 +184,16 @@ class TrustBound:
         per_trajectory = np.sum(np.where(self.mask, per_step, 0.0), axis=1)
         return mixture_log_renyi2(per_trajectory, self.component, self.alpha)
 
+    def estimate(self, weights: np.ndarray) -> float:
+        """:return: the plain importance-weighted return estimate of the estimator's weights"""
+        if self.per_decision:
+            return float(np.mean(np.sum(weights * self.discounted, axis=1)))
+        return float(np.mean(weights[:, -1] * self.discounted.sum(axis=1)))
+
     def __call__(self, weights: np.ndarray) -> float:
         """:return: the bound at the current policy, given its importance weights"""
-        model = self.model
-        family, theta = model.policy.density_family(), model.policy.get_params()
-        estimate, _ = estimate_return(model.estimator_settings, model._require_data(), weights, family, theta)
-        log_penalty = 0.5 * (self.log_divergence() - np.log(self.n))
-        penalty = self.penalty * self.return_range * float(np.exp(min(log_penalty, 700.0)))
-        return float(estimate - penalty)
+        log_error = 0.5 * (self.log_divergence() - np.log(self.n))
+        return self.estimate(weights) - self.penalty * self.return_spread * float(np.exp(min(log_error, 700.0)))
 
 
 class InnerLoop:
@@ -247,10 +259,12 @@ class InnerLoop:
             trace.steps.append(step)
             start, state = self._vector(), copy.deepcopy(self.optimizer.state_dict())
             self._propose(step.gradient)
+            step.candidate = self.policy.get_params()
             if bound is not None:
                 searched = self._line_search(bound, start, self._vector() - start, value)
                 if searched is not None:
                     step.step_scale, value, weights = searched
+                    step.candidate = self.policy.get_params()
                     continue
                 trace.stop = "bound"
             elif k == 0:  # the usual step
@@ -273,44 +287,27 @@ class InnerLoop:
         self, bound: TrustBound, start: th.Tensor, direction: th.Tensor, base: float
     ) -> tuple[float, float, np.ndarray] | None:
         """
-        Search ``start + eta * direction`` for a bound above ``base``: ``eta = 1``, then doubling while it improves,
-        or halving until it beats ``base``. Leaves the policy at the best candidate found.
+        The best of ``start + eta * direction`` on the trust bound, ``eta`` on the grid ``2^-m .. 2^m`` around the
+        optimizer's proposal (``2 m + 1 = max_evaluations`` candidates): the proposal's scale may be off by orders of
+        magnitude either way (a tiny or a diverging step size), the grid is not. Candidates below the ESS floor (or
+        whose weights overflow) do not count. Leaves the policy at the best candidate when it beats ``base``.
 
         :return: ``(eta, bound, weights)`` of the best candidate, or None when none beats ``base``
         """
-        evaluations = 0
-
-        def value(eta: float) -> tuple[float, np.ndarray | None]:
-            nonlocal evaluations
-            evaluations += 1
+        half = (self.settings.max_evaluations - 1) // 2
+        best: tuple[float, float, np.ndarray] | None = None
+        for power in range(-half, half + 1):
+            eta = 2.0**power
             self._set_vector(start + eta * direction)
             try:
                 weights = self.weights()
             except ValueError:  # weights overflow far from the data: not a candidate
-                return -np.inf, None
+                continue
             if self.model._ess(weights) < self.model.ess_min:
-                return -np.inf, weights
-            return bound(weights), weights
-
-        best: tuple[float, float, np.ndarray] | None = None
-        first, weights = value(1.0)
-        if first > base and weights is not None:
-            best = (1.0, first, weights)
-            eta = 2.0
-            while evaluations < self.settings.max_evaluations:
-                candidate, weights = value(eta)
-                if not candidate > best[1] or weights is None:
-                    break
-                best = (eta, candidate, weights)
-                eta *= 2.0
-        else:
-            eta = 0.5
-            while evaluations < self.settings.max_evaluations:
-                candidate, weights = value(eta)
-                if candidate > base and weights is not None:
-                    best = (eta, candidate, weights)
-                    break
-                eta *= 0.5
+                continue
+            value = bound(weights)
+            if value > base and (best is None or value > best[1]):
+                best = (eta, value, weights)
         if best is not None:
             self._set_vector(start + best[0] * direction)
         return best

@@ -96,14 +96,16 @@ class Dimension:
     :param applies: whether a run with this configuration uses the hyperparameter (searched only then)
     :param limits: the smallest and largest values the configuration accepts (None: no bound); the searched range
         is ``[low, high]`` intersected with them
+    :param choices: a categorical dimension's values (``suggest_categorical``; ``low`` and ``high`` are unused)
     """
 
-    low: float
-    high: float
+    low: float = 0.0
+    high: float = 0.0
     integer: bool = False
     log: bool = False
     applies: Callable[[RunConfig], bool] = lambda config: True
     limits: Callable[[RunConfig], Limits] = lambda config: (None, None)
+    choices: tuple[Any, ...] | None = None
 
 
 def _adaptive(config: RunConfig) -> bool:
@@ -112,6 +114,10 @@ def _adaptive(config: RunConfig) -> bool:
 
 def _fixed_batch(config: RunConfig) -> bool:
     return not config.adaptive_batch
+
+
+def _transfer(config: RunConfig) -> bool:
+    return config.transfer
 
 
 def _smallest_cap(*caps: int | None) -> int | None:
@@ -140,6 +146,8 @@ SEARCH_SPACE: dict[str, Dimension] = {
     "n_min": Dimension(1, 10, integer=True, applies=_adaptive, limits=_n_min_limits),
     "ess_min": Dimension(5.0, 100.0, log=True, applies=_adaptive, limits=_ess_min_limits),
     "batch_episodes": Dimension(2, 50, integer=True, applies=_fixed_batch, limits=_batch_episodes_limits),
+    # GPOMDP and REINFORCE use each batch once: several steps per batch need a transfer estimator
+    "offline_steps": Dimension(choices=(1, 5, 20, "auto"), applies=_transfer),
 }
 
 
@@ -156,6 +164,9 @@ def search_ranges(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, tuple[
     ranges = {}
     for name, dimension in SEARCH_SPACE.items():
         if not dimension.applies(config):
+            continue
+        if dimension.choices is not None:
+            ranges[name] = (0.0, 0.0, dimension)
             continue
         smallest, largest = dimension.limits(config)
         low = dimension.low if smallest is None else max(dimension.low, smallest)
@@ -182,7 +193,9 @@ def sample_hyperparameters(trial: "optuna.Trial", algo: str, hyperparams: Mappin
     """
     sampled: dict[str, Any] = {}
     for name, (low, high, dimension) in search_ranges(algo, hyperparams).items():
-        if dimension.integer:
+        if dimension.choices is not None:
+            sampled[name] = trial.suggest_categorical(name, list(dimension.choices))
+        elif dimension.integer:
             sampled[name] = trial.suggest_int(name, int(low), int(high), log=dimension.log)
         else:
             sampled[name] = trial.suggest_float(name, float(low), float(high), log=dimension.log)

@@ -86,11 +86,12 @@ def test_the_space_is_narrowed_only_as_far_as_validation_needs() -> None:
 
 
 def test_each_run_samples_what_it_uses() -> None:
-    assert set(search_ranges("mis_gpomdp", {})) == {"learning_rate", "n_min", "ess_min"}
-    assert set(search_ranges("mis_gpomdp", {"adaptive_batch": False})) == {"learning_rate", "batch_episodes"}
-    assert set(search_ranges("gpomdp", {})) == {"learning_rate", "batch_episodes"}
+    assert set(search_ranges("mis_gpomdp", {})) == {"learning_rate", "n_min", "ess_min", "offline_steps"}
+    fixed = {"learning_rate", "batch_episodes", "offline_steps"}
+    assert set(search_ranges("mis_gpomdp", {"adaptive_batch": False})) == fixed
+    assert set(search_ranges("gpomdp", {})) == {"learning_rate", "batch_episodes"}  # each batch used once
     assert set(search_ranges("gpomdp", {"estimator": "REINFORCE"})) == {"learning_rate", "batch_episodes"}
-    assert set(SEARCH_SPACE) == {"learning_rate", "n_min", "ess_min", "batch_episodes"}
+    assert set(SEARCH_SPACE) == {"learning_rate", "n_min", "ess_min", "batch_episodes", "offline_steps"}
 
 
 def test_a_configuration_without_valid_values_fails_before_the_study() -> None:

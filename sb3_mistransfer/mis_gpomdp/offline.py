@@ -19,7 +19,8 @@ the gradient with the chosen estimator at the current parameters:
   bounded over the mixture's components: :func:`~sb3_mistransfer.estimators.divergence.mixture_log_renyi2`), not
   from the weights, whose sample statistics look fine exactly where they are least reliable. The search tries
   ``theta + eta d`` for ``eta`` on the grid ``2^-6 .. 2^6`` (``max_evaluations`` = 13 candidates) and keeps the
-  best; candidates below the ESS floor do not count. If none improves, the step is undone and the batch ends; at most ``max_steps`` steps per batch.
+  best; candidates below the ESS floor do not count. If none improves, the step is undone and the batch ends; at
+  most ``max_steps`` steps per batch.
 
 Each step costs about the estimator part of one iteration (the policy's prefix densities on the stored states, the
 estimates) plus, for ``"auto"``, the candidates of the line search; the mixture caches are never rebuilt.

@@ -5,6 +5,7 @@ so far, the trust bound is the documented formula, and save/load and the cap kee
 """
 
 import csv
+import itertools
 import math
 from pathlib import Path
 from typing import Any
@@ -162,7 +163,7 @@ def test_auto_steps_only_where_the_bound_improves(sources: TrajectoryDataset) ->
     for trace in traces.traces:
         assert trace.stop in ("bound", "cap")
         values = [step.bound for step in trace.steps]
-        assert all(later > earlier for earlier, later in zip(values, values[1:], strict=False))  # each step improves
+        assert all(later > earlier for earlier, later in itertools.pairwise(values))  # each step improves
         if trace.stop == "cap":
             assert trace.n_accepted == 20
 

@@ -292,6 +292,24 @@ class TrajectoryBuffer(TrajectoryStorage):
             return np.zeros((0, self.horizon))
         return log_balance_weights(self.log_target(family, params), self.log_mixture(), len(self))
 
+    def log_weights_many(self, policy_log_probs: np.ndarray, own_component: bool = False) -> np.ndarray:
+        """
+        Log-weights of every prefix under several candidate policies at once (a line search).
+
+        :param policy_log_probs: ``(N, T, m)`` log-density of every stored action under each candidate (any value
+            on padded steps)
+        :param own_component: own-component (IS) weights instead of the balance heuristic
+        :return: ``(N, T, m)``
+        """
+        if len(self) == 0:
+            return np.zeros((0, self.horizon, policy_log_probs.shape[-1]))
+        per_step = np.where(self.mask[:, :, None], policy_log_probs, 0.0)
+        mixture = self._require_mixture()
+        log_target = np.cumsum(per_step, axis=1) + mixture.target_model_prefix()[:, :, None]
+        if own_component:
+            return log_target - mixture.log_own()[:, :, None]
+        return log_balance_weights(log_target, self.log_mixture()[:, :, None], len(self))
+
     def log_is_weights(self, family: LinearGaussianFamily, params: np.ndarray) -> np.ndarray:
         """``(N, T)`` own-component log-weights ``L_theta - L_{j(i)}`` of every prefix."""
         if len(self) == 0:

@@ -129,6 +129,20 @@ class LinearGaussianFamily:
         standardized = (actions - self.mean(theta, obs, features)) * np.exp(-self.log_std)
         return -0.5 * np.sum(standardized**2, axis=-1) - float(np.sum(self.log_std)) - 0.5 * self.action_dim * _LOG_2PI
 
+    def mean_many(self, thetas: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """
+        Means under several parameter vectors at once (same features).
+
+        :param thetas: ``(m, n_mean_params)`` flat mean parameters
+        :param obs: ``(..., obs_dim)``
+        :return: ``(..., m, action_dim)``
+        """
+        thetas = np.asarray(thetas, dtype=np.float64)
+        if thetas.ndim != 2 or thetas.shape[1] != self.n_mean_params:
+            raise ValueError(f"thetas must have shape (m, {self.n_mean_params}), got {thetas.shape}")
+        gains = thetas.reshape(thetas.shape[0], self.action_dim, self.feature_map.n_features)
+        return np.einsum("...f,maf->...ma", self.feature_map(obs), gains)
+
     def log_prob_many(self, thetas: np.ndarray, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """
         Log-densities under several parameter vectors at once (same features and std).
@@ -138,11 +152,14 @@ class LinearGaussianFamily:
         :param actions: unclipped actions ``(..., action_dim)``
         :return: ``(..., m)``
         """
-        thetas = np.asarray(thetas, dtype=np.float64)
-        if thetas.ndim != 2 or thetas.shape[1] != self.n_mean_params:
-            raise ValueError(f"thetas must have shape (m, {self.n_mean_params}), got {thetas.shape}")
-        gains = thetas.reshape(thetas.shape[0], self.action_dim, self.feature_map.n_features)
-        means = np.einsum("...f,maf->...ma", self.feature_map(obs), gains)
+        return self.log_prob_of_means(self.mean_many(thetas, obs), actions)
+
+    def log_prob_of_means(self, means: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """
+        :param means: ``(..., m, action_dim)`` means (of several parameter vectors, from :meth:`mean_many`)
+        :param actions: unclipped actions ``(..., action_dim)``
+        :return: ``(..., m)`` log-densities at this family's std
+        """
         standardized = (np.asarray(actions, dtype=np.float64)[..., None, :] - means) * np.exp(-self.log_std)
         return -0.5 * np.sum(standardized**2, axis=-1) - float(np.sum(self.log_std)) - 0.5 * self.action_dim * _LOG_2PI
 

@@ -8,6 +8,7 @@ from sb3_mistransfer.estimators.control_variates import (
     pdcv_gradient,
 )
 from sb3_mistransfer.estimators.ess import (
+    column_effective_sample_sizes,
     defensive_batch_size,
     effective_sample_size,
     per_decision_defensive_batch_size,
@@ -37,6 +38,7 @@ __all__ = [
     "NO_TRANSFER_ESTIMATORS",
     "PER_DECISION_ESTIMATORS",
     "TRANSFER_ESTIMATORS",
+    "column_effective_sample_sizes",
     "component_folds",
     "cv_gradient",
     "defensive_batch_size",

@@ -24,7 +24,12 @@ def gaussian_log_renyi2(mean_p: np.ndarray, log_std_p: np.ndarray, mean_q: np.nd
     :param log_std_q: ``(a,)`` (or broadcastable) log stds of Q
     :return: ``(...)``
     """
-    var_p, var_q = np.exp(2.0 * np.asarray(log_std_p)), np.exp(2.0 * np.asarray(log_std_q))
+    log_std_p, log_std_q = np.asarray(log_std_p, dtype=np.float64), np.asarray(log_std_q, dtype=np.float64)
+    common = log_std_p.flat[0]
+    if np.all(log_std_p == common) and np.all(log_std_q == common):  # one std everywhere, the usual case
+        difference = np.asarray(mean_p) - np.asarray(mean_q)
+        return np.sum(difference**2, axis=-1) * float(np.exp(-2.0 * common))
+    var_p, var_q = np.exp(2.0 * log_std_p), np.exp(2.0 * log_std_q)
     spread = 2.0 * var_q - var_p
     finite = spread > 0
     safe = np.where(finite, spread, 1.0)
@@ -36,44 +41,48 @@ def gaussian_log_renyi2(mean_p: np.ndarray, log_std_p: np.ndarray, mean_q: np.nd
     return np.sum(np.where(finite, per_dim, np.inf), axis=-1)
 
 
-def mixture_log_renyi2(log_d2_per_trajectory: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> float:
+def mixture_log_renyi2(log_d2_per_trajectory: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> np.ndarray | float:
     """
     Bound of ``log d_2(P || sum_k alpha_k Q_k)`` from per-trajectory divergences to each trajectory's own behaviour.
 
     Each component's divergence is estimated on its own trajectories, ``D_k = mean_{i in k} prod_t d_2(pi_P(.|s_t) ||
     pi_k(.|s_t))`` (POIS's estimate: the per-state closed form multiplied along the stored trajectory); joint
     convexity of ``x^2 / y`` then bounds the mixture's, ``d_2(P || sum_k alpha_k Q_k) <= (sum_k alpha_k / D_k)^-1``:
-    the divergence is small as soon as one large component is close to P.
+    the divergence is small as soon as one large component is close to P. A component whose divergence is infinite
+    contributes ``alpha_k / inf = 0``.
 
-    :param log_d2_per_trajectory: ``(n,)`` ``sum_t log d_2`` of each trajectory against its own behaviour
+    :param log_d2_per_trajectory: ``(n,)`` ``sum_t log d_2`` of each trajectory against its own behaviour, or
+        ``(n, m)`` for ``m`` policies P at once
     :param component: ``(n,)`` component index of each trajectory
     :param alpha: ``(M,)`` component proportions
-    :return: the log of the bound
+    :return: the log of the bound (``(m,)`` for ``(n, m)`` input)
     """
     log_d2 = np.asarray(log_d2_per_trajectory, dtype=np.float64)
     component = np.asarray(component, dtype=np.int64)
     alpha = np.asarray(alpha, dtype=np.float64)
-    if log_d2.shape != component.shape or log_d2.ndim != 1 or log_d2.size == 0:
-        raise ValueError(f"need (n,) divergences and components, got {log_d2.shape} and {component.shape}")
+    if log_d2.ndim not in (1, 2) or log_d2.shape[0] != component.shape[0] or component.ndim != 1 or not log_d2.size:
+        raise ValueError(f"need (n,) or (n, m) divergences and (n,) components, got {log_d2.shape} and {component.shape}")
+    columns = log_d2.reshape(log_d2.shape[0], -1)
     n_components = alpha.shape[0]
     counts = np.bincount(component, minlength=n_components)
     present = counts > 0
-    # log-mean-exp per component, vectorised: shift by each component's largest value
-    largest = np.full(n_components, -np.inf)
-    np.maximum.at(largest, component, log_d2)
-    if np.any(np.isposinf(largest[present])):
-        return float(np.inf) if np.all(np.isposinf(largest[present])) else _without_infinite(log_d2, component, alpha)
-    sums = np.bincount(component, weights=np.exp(log_d2 - largest[component]), minlength=n_components)
-    log_components = largest[present] + np.log(sums[present]) - np.log(counts[present])
-    return float(-logsumexp(np.log(alpha[present]) - log_components))
-
-
-def _without_infinite(log_d2: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> float:
-    """The bound when some components' divergence is infinite: they contribute ``alpha_k / inf = 0``."""
-    infinite = np.zeros(alpha.shape[0], dtype=bool)
-    infinite[component[np.isposinf(log_d2)]] = True
-    keep = ~infinite[component]
-    return mixture_log_renyi2(log_d2[keep], component[keep], np.where(infinite, 0.0, alpha)) if keep.any() else float(np.inf)
+    # log-mean-exp per component and column, vectorised: shift by each component's largest finite value
+    finite = np.where(np.isposinf(columns), -np.inf, columns)
+    largest = np.full((n_components, columns.shape[1]), -np.inf)
+    np.maximum.at(largest, component, finite)
+    shift = np.where(np.isfinite(largest), largest, 0.0)
+    sums = np.zeros_like(largest)
+    np.add.at(sums, component, np.exp(finite - shift[component]))
+    with np.errstate(divide="ignore"):
+        log_components = shift + np.log(sums) - np.log(np.maximum(counts, 1))[:, None]
+    # +inf if any trajectory of the component has an infinite divergence: it drops out of the bound
+    infinite = np.zeros_like(largest, dtype=bool)
+    np.logical_or.at(infinite, component, np.isposinf(columns))
+    log_components = np.where(infinite, np.inf, log_components)[present]
+    with np.errstate(divide="ignore"):
+        terms = np.log(alpha[present])[:, None] - log_components
+    result = -logsumexp(terms, axis=0)
+    return float(result[0]) if log_d2.ndim == 1 else result
 
 
 __all__ = ["gaussian_log_renyi2", "mixture_log_renyi2"]

@@ -52,6 +52,19 @@ def effective_sample_size(weights: np.ndarray) -> float:
     return float(_ess_columns(weights[:, None])[0])
 
 
+def column_effective_sample_sizes(weights: np.ndarray) -> np.ndarray:
+    """
+    :func:`effective_sample_size` of every column at once.
+
+    :param weights: ``(n, ...)`` importance weights, trajectories along the first axis
+    :return: ``(...)`` the ESS of each column
+    """
+    weights = _check_weights(weights)
+    if weights.shape[0] == 0:
+        return np.zeros(weights.shape[1:])
+    return _ess_columns(weights.reshape(weights.shape[0], -1)).reshape(weights.shape[1:])
+
+
 def per_decision_effective_sample_size(weights: np.ndarray) -> float:
     """
     ESS of per-decision weights: the minimum over time steps of :func:`effective_sample_size`.

@@ -236,6 +236,11 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
             "uses each batch once (it has nothing to reuse). For several steps on the last batch only (as PPO does), "
             "use estimator='PD-IS' with max_components=1 and offline_steps"
         )
+    if offline.automatic and (policy_kwargs or {}).get("learn_log_std"):
+        raise ValueError(
+            "offline_steps='auto' searches the policy's mean parameters at a fixed std; with learn_log_std=True use an "
+            "integer offline_steps"
+        )
     if not _finite_number(model.gamma) or not 0.0 <= float(model.gamma) <= 1.0:
         raise ValueError(f"gamma must be a number in [0, 1], got {model.gamma!r}")
     if model.horizon is not None:

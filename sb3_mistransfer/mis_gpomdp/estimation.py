@@ -17,6 +17,7 @@ from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
 from sb3_mistransfer.estimators import (
     PER_DECISION_ESTIMATORS,
     TRANSFER_ESTIMATORS,
+    column_effective_sample_sizes,
     cv_gradient,
     defensive_batch_size,
     effective_sample_size,
@@ -196,6 +197,27 @@ def importance_weights(
     if settings.transfer:
         return weights_from_log(buffer.log_mis_weights(family, theta))
     return np.ones((rows.stop - rows.start, buffer.horizon))
+
+
+def log_importance_weights_many(
+    settings: EstimatorSettings, buffer: TrajectoryBuffer, policy_log_probs: np.ndarray
+) -> np.ndarray:
+    """
+    The log of :func:`importance_weights` of a transfer estimator under several candidate policies at once.
+
+    :param policy_log_probs: ``(n, T, m)`` log-density of every stored action under each candidate
+    :return: ``(n, T, m)`` log-weights
+    """
+    if not settings.transfer:
+        raise ValueError(f"estimator {settings.name} uses no importance weights")
+    return buffer.log_weights_many(policy_log_probs, own_component=settings.name in ("IS", "PD-IS"))
+
+
+def weights_ess_many(settings: EstimatorSettings, weights: np.ndarray) -> np.ndarray:
+    """:return: ``(m,)`` :func:`weights_ess` of ``(n, T, m)`` weights of several parameter vectors"""
+    if settings.per_decision:
+        return column_effective_sample_sizes(weights).min(axis=0)
+    return column_effective_sample_sizes(weights[:, -1])
 
 
 def estimate_gradient(

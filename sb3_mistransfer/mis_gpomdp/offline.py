@@ -18,8 +18,9 @@ the gradient with the chosen estimator at the current parameters:
   computed from the policies themselves (closed form per stored state, multiplied along each trajectory and
   bounded over the mixture's components: :func:`~sb3_mistransfer.estimators.divergence.mixture_log_renyi2`), not
   from the weights, whose sample statistics look fine exactly where they are least reliable. The search tries
-  ``theta + eta d`` for ``eta`` on the grid ``2^-6 .. 2^6`` (``max_evaluations`` = 13 candidates) and keeps the
-  best; candidates below the ESS floor do not count. If none improves, the step is undone and the batch ends; at
+  ``theta + eta d`` for ``eta`` on the grid ``2^-6 .. 2^6`` (``max_evaluations`` = 13 candidates), then on the
+  same grid of negative ``eta`` if none improves the bound (near an optimum the sign of an estimated gradient is
+  noise), and keeps the best; candidates below the ESS floor do not count. If none improves, the step is undone and the batch ends; at
   most ``max_steps`` steps per batch.
 
 Each step costs about the estimator part of one iteration (the policy's prefix densities on the stored states, the
@@ -35,7 +36,11 @@ import torch as th
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from sb3_mistransfer.estimators.divergence import gaussian_log_renyi2, mixture_log_renyi2
-from sb3_mistransfer.mis_gpomdp.estimation import estimate_gradient, importance_weights
+from sb3_mistransfer.mis_gpomdp.estimation import (
+    estimate_gradient,
+    importance_weights,
+    log_importance_weights_many,
+)
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
@@ -43,7 +48,7 @@ if TYPE_CHECKING:
 
 OfflineSteps = int | Literal["auto"]
 #: steps per batch at most with ``offline_steps="auto"``
-AUTO_MAX_STEPS = 20
+AUTO_MAX_STEPS = 10
 #: penalty coefficient of the trust bound (``offline_kwargs["penalty"]``)
 DEFAULT_PENALTY = 1.0
 #: candidates per line search at most (``offline_kwargs["max_evaluations"]``)
@@ -144,7 +149,8 @@ class OfflineTrace:
 
 class TrustBound:
     """
-    ``B(theta) = J_hat(theta) - penalty * sd(R) * sqrt(d_2(theta) / N)`` on the stored data (fixed during a batch).
+    ``B(theta) = J_hat(theta) - penalty * sd(R) * sqrt(d_2(theta) / N)`` on the stored data (fixed during a batch),
+    evaluated for several parameter vectors at once.
 
     ``J_hat`` is the plain importance-weighted return estimate of the estimator's weights (per-decision or not; the
     control variates of CV and PDCV reduce its variance, not its mean, and the line search compares candidates on
@@ -159,42 +165,57 @@ class TrustBound:
     def __init__(self, model: "MISGPOMDP", penalty: float) -> None:
         buffer = model._require_data()
         self.model = model
+        self.buffer = buffer
         self.penalty = penalty
         self.n = len(buffer)
         self.discounted = buffer.discounted_rewards()
         returns = self.discounted.sum(axis=1)
         self.return_spread = float(np.std(returns))
         # Each stored step under its own behaviour policy: its mean and log-std, computed once per batch.
-        self.behaviour_means = np.zeros((self.n, buffer.horizon, buffer.action_dim))
-        self.behaviour_log_std = np.zeros((self.n, 1, buffer.action_dim))
+        self.behaviour_means = np.zeros((self.n, buffer.horizon, 1, buffer.action_dim))
+        self.behaviour_log_std = np.zeros((self.n, 1, 1, buffer.action_dim))
         for comp in buffer.components:
             rows = comp.rows
-            self.behaviour_means[rows] = comp.family.mean(comp.params, buffer.observations[rows])
+            self.behaviour_means[rows, :, 0] = comp.family.mean(comp.params, buffer.observations[rows])
             self.behaviour_log_std[rows] = comp.family.log_std
         self.mask = buffer.mask
         self.component = buffer.component
         self.alpha = buffer.component_sizes / self.n
-        self.per_decision = model.estimator_settings.per_decision
+        self.settings = model.estimator_settings
 
-    def log_divergence(self) -> float:
-        """:return: ``log d_2`` bound from the current policy to the behaviour mixture"""
-        buffer = self.model._require_data()
-        family, theta = self.model.policy.density_family(), self.model.policy.get_params()
-        means = family.mean(theta, buffer.observations)
+    def log_divergences(self, means: np.ndarray) -> np.ndarray:
+        """
+        :param means: ``(N, T, m, a)`` the candidates' means on the stored states
+        :return: ``(m,)`` ``log d_2`` bounds from each candidate to the behaviour mixture
+        """
+        family = self.model.policy.density_family()
         per_step = gaussian_log_renyi2(means, family.log_std, self.behaviour_means, self.behaviour_log_std)
-        per_trajectory = np.sum(np.where(self.mask, per_step, 0.0), axis=1)
+        per_trajectory = np.sum(np.where(self.mask[:, :, None], per_step, 0.0), axis=1)  # (N, m)
         return mixture_log_renyi2(per_trajectory, self.component, self.alpha)
 
-    def estimate(self, weights: np.ndarray) -> float:
-        """:return: the plain importance-weighted return estimate of the estimator's weights"""
-        if self.per_decision:
-            return float(np.mean(np.sum(weights * self.discounted, axis=1)))
-        return float(np.mean(weights[:, -1] * self.discounted.sum(axis=1)))
+    def evaluate(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :param thetas: ``(m, d)`` parameter vectors of the current policy family
+        :return: the bound at each (``-inf`` where the weights overflow) and the ``(n, T, m)`` weights
+        """
+        family = self.model.policy.density_family()
+        means = family.mean_many(thetas, self.buffer.observations)  # (N, T, m, a), shared by densities and divergences
+        log_probs = family.log_prob_of_means(means, self.buffer.actions)
+        log_weights = log_importance_weights_many(self.settings, self.buffer, log_probs)
+        valid = np.all(log_weights <= 700.0, axis=(0, 1)) & ~np.any(np.isnan(log_weights), axis=(0, 1))
+        weights = np.exp(np.where(valid, log_weights, -np.inf))
+        if self.settings.per_decision:
+            estimate = np.einsum("itm,it->m", weights, self.discounted) / self.n
+        else:
+            estimate = weights[:, -1] @ self.discounted.sum(axis=1) / self.n
+        log_error = 0.5 * (self.log_divergences(means) - np.log(self.n))
+        bound = estimate - self.penalty * self.return_spread * np.exp(np.minimum(log_error, 700.0))
+        return np.where(valid, bound, -np.inf), weights
 
-    def __call__(self, weights: np.ndarray) -> float:
-        """:return: the bound at the current policy, given its importance weights"""
-        log_error = 0.5 * (self.log_divergence() - np.log(self.n))
-        return self.estimate(weights) - self.penalty * self.return_spread * float(np.exp(min(log_error, 700.0)))
+    @property
+    def tolerance(self) -> float:
+        """The smallest improvement of the bound worth a step (a thousandth of the return's standard-error scale)."""
+        return 1e-3 * self.return_spread / np.sqrt(self.n)
 
 
 class InnerLoop:
@@ -250,7 +271,7 @@ class InnerLoop:
         weights = self.weights()
         trace.first_weights = weights
         bound = TrustBound(model, settings.penalty) if settings.automatic else None
-        value = bound(weights) if bound is not None else float("nan")
+        value = float(bound.evaluate(self.policy.get_params()[None])[0][0]) if bound is not None else float("nan")
         for k in range(settings.max_steps):
             ess = model._ess(weights)
             if bound is None and k > 0 and ess < model.ess_min:
@@ -289,29 +310,28 @@ class InnerLoop:
     ) -> tuple[float, float, np.ndarray] | None:
         """
         The best of ``start + eta * direction`` on the trust bound, ``eta`` on the grid ``2^-m .. 2^m`` around the
-        optimizer's proposal (``2 m + 1 = max_evaluations`` candidates): the proposal's scale may be off by orders of
-        magnitude either way (a tiny or a diverging step size), the grid is not. Candidates below the ESS floor (or
-        whose weights overflow) do not count. Leaves the policy at the best candidate when it beats ``base``.
+        optimizer's proposal (``2 m + 1 = max_evaluations`` candidates, evaluated at once), then on ``-2^-m ..
+        -2^m`` if none of them beats ``base``: the proposal's scale may be off by orders of magnitude either way (a
+        tiny or a diverging step size), the grid is not, and near an optimum the estimated gradient's sign is noise.
+        Candidates below the ESS floor (or whose weights overflow) do not count, nor improvements smaller than
+        :attr:`TrustBound.tolerance`. Leaves the policy at the best candidate when it beats ``base``.
 
         :return: ``(eta, bound, weights)`` of the best candidate, or None when none beats ``base``
         """
         half = (self.settings.max_evaluations - 1) // 2
-        best: tuple[float, float, np.ndarray] | None = None
-        for power in range(-half, half + 1):
-            eta = 2.0**power
-            self._set_vector(start + eta * direction)
-            try:
-                weights = self.weights()
-            except ValueError:  # weights overflow far from the data: not a candidate
-                continue
-            if self.model._ess(weights) < self.model.ess_min:
-                continue
-            value = bound(weights)
-            if value > base and (best is None or value > best[1]):
-                best = (eta, value, weights)
-        if best is not None:
-            self._set_vector(start + best[0] * direction)
-        return best
+        grid = 2.0 ** np.arange(-half, half + 1)
+        for etas in (grid, -grid):
+            candidates = start.numpy()[None, :] + etas[:, None] * direction.numpy()[None, :]
+            values, weights = bound.evaluate(candidates)
+            # the ESS floor, checked from the best candidate down (the ESS costs as much as the bound)
+            for best in np.argsort(-values):
+                if not values[best] > base + bound.tolerance:
+                    break
+                if self.model._ess(weights[:, :, best]) >= self.model.ess_min:
+                    self._set_vector(start + float(etas[best]) * direction)
+                    return float(etas[best]), float(values[best]), np.ascontiguousarray(weights[:, :, best])
+        self._set_vector(start)
+        return None
 
 
 __all__ = [

@@ -113,3 +113,13 @@ def test_mixture_bound_by_hand() -> None:
     with_inf[4] = np.inf
     expected = 1.0 / sum(a / dk for a, dk in zip(alpha[:2], d[:2], strict=True))
     assert mixture_log_renyi2(with_inf, component, alpha) == pytest.approx(math.log(expected), rel=1e-12)
+
+
+def test_mixture_bound_of_several_policies_is_the_bound_of_each() -> None:
+    rng = np.random.default_rng(3)
+    log_d2 = rng.normal(size=(12, 4)) * 3.0
+    log_d2[2, 1] = np.inf
+    component = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2, 3, 3, 3])
+    alpha = np.bincount(component) / 12
+    columns = mixture_log_renyi2(log_d2, component, alpha)
+    np.testing.assert_allclose(columns, [mixture_log_renyi2(log_d2[:, k], component, alpha) for k in range(4)], rtol=1e-12)

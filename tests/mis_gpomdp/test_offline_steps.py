@@ -151,8 +151,12 @@ def test_the_trust_bound_is_the_documented_formula(sources: TrajectoryDataset) -
     bound = TrustBound(model, penalty=0.7)
     for theta in (-0.1, -0.25, -0.45):
         by_hand = _bound_by_hand(model, np.array([theta]), 0.7)
-        model.set_policy_params([theta])
-        assert bound(model._weights()) == pytest.approx(by_hand, rel=1e-9)
+        values, weights = bound.evaluate(np.array([[theta]]))
+        assert values[0] == pytest.approx(by_hand, rel=1e-9)
+        np.testing.assert_allclose(weights[:, :, 0], model._weights(), rtol=1e-12)
+    # several candidates at once: the same values
+    values, _ = bound.evaluate(np.array([[-0.1], [-0.25], [-0.45]]))
+    np.testing.assert_allclose(values, [_bound_by_hand(model, np.array([t]), 0.7) for t in (-0.1, -0.25, -0.45)], rtol=1e-9)
 
 
 def test_auto_steps_only_where_the_bound_improves(sources: TrajectoryDataset) -> None:
@@ -209,6 +213,12 @@ def test_no_transfer_estimators_refuse_offline_steps() -> None:
 def test_bad_offline_settings_are_refused(steps: Any, kwargs: Any, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         MISGPOMDP(LQG, offline_steps=steps, offline_kwargs=kwargs)
+
+
+def test_auto_needs_a_fixed_std() -> None:
+    with pytest.raises(ValueError, match="fixed std"):
+        MISGPOMDP(LQG, offline_steps="auto", policy_kwargs={"learn_log_std": True})
+    MISGPOMDP(LQG, offline_steps=3, policy_kwargs={"learn_log_std": True}).learn(200)
 
 
 def test_save_load_and_the_cap_with_offline_steps(tmp_path: Path, sources: TrajectoryDataset) -> None:

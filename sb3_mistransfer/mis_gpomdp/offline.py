@@ -20,8 +20,8 @@ the gradient with the chosen estimator at the current parameters:
   from the weights, whose sample statistics look fine exactly where they are least reliable. The search tries
   ``theta + eta d`` for ``eta`` on the grid ``2^-6 .. 2^6`` (``max_evaluations`` = 13 candidates), then on the
   same grid of negative ``eta`` if none improves the bound (near an optimum the sign of an estimated gradient is
-  noise), and keeps the best; candidates below the ESS floor do not count. If none improves, the step is undone and the batch ends; at
-  most ``max_steps`` steps per batch.
+  noise), and keeps the best; candidates below the ESS floor do not count. If none improves, the step is undone
+  and the batch ends; at most ``max_steps`` steps per batch.
 
 Each step costs about the estimator part of one iteration (the policy's prefix densities on the stored states, the
 estimates) plus, for ``"auto"``, the candidates of the line search; the mixture caches are never rebuilt.

@@ -106,6 +106,15 @@ class CartPoleModel(TransitionModel):
             "pseudo_likelihood_std": self.pseudo_likelihood_std,
         }
 
+    def _forces(self, actions: np.ndarray) -> np.ndarray:
+        """
+        The force on the cart of each action (the one piece a variant with other actions changes).
+
+        :param actions: ``(N, 1)`` checked actions
+        :return: ``(N,)`` forces ``force_mag * clip(a, -1, 1)``
+        """
+        return self.force_mag * np.clip(actions[:, 0], -1.0, 1.0)
+
     def deterministic_next(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """
         Noise-free Euler step ``f(s, a)``.
@@ -116,7 +125,7 @@ class CartPoleModel(TransitionModel):
         """
         s, a, _ = self._check(obs, actions)
         x, x_dot, theta, theta_dot = s.T
-        force = self.force_mag * np.clip(a[:, 0], -1.0, 1.0)
+        force = self._forces(a)
         total_mass = self.masscart + self.masspole
         polemass_length = self.masspole * self.length
         cos, sin = np.cos(theta), np.sin(theta)
@@ -155,19 +164,10 @@ class CartPoleModel(TransitionModel):
         return f
 
 
-class ContinuousCartPoleEnv(MisTransferEnv):
+class _CartPoleEnv(MisTransferEnv):
     """
-    Cart-pole with a continuous force and a noisy Euler step (see the module docstring).
-
-    ``gamma = 0.99`` is the documented default discount; registered with ``max_episode_steps=200``.
-
-    :param masscart: cart mass (target 1.0)
-    :param length: pole half-length (target 0.5)
-    :param noise_std: std of the Gaussian noise on the two velocities; ``None`` means 0.05, or 0 when
-        ``pseudo_likelihood_std`` is set. ``noise_std=0`` without pseudo-likelihood is deterministic and
-        ``log_prob`` raises.
-    :param pseudo_likelihood_std: authors'-code option: deterministic steps and a Gaussian pseudo-likelihood
-    :param render_mode: ``None`` or ``"rgb_array"``
+    What the cart-pole envs share: observations, reward, termination, initial states and
+    rendering. Subclasses set ``transition_model`` and ``action_space`` and then call :meth:`_setup`.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
@@ -175,23 +175,11 @@ class ContinuousCartPoleEnv(MisTransferEnv):
     default_horizon = 200
     transition_model: CartPoleModel
 
-    def __init__(
-        self,
-        masscart: float = 1.0,
-        length: float = 0.5,
-        noise_std: float | None = None,
-        pseudo_likelihood_std: float | None = None,
-        render_mode: str | None = None,
-    ) -> None:
-        super().__init__(render_mode)
-        if noise_std is None:
-            noise_std = 0.05 if pseudo_likelihood_std is None else 0.0
-        self.transition_model = CartPoleModel(masscart, length, noise_std, pseudo_likelihood_std)
+    def _setup(self) -> None:
         pos_x = X_THRESHOLD + CartPoleModel.tau * VELOCITY_BOUND
         pos_theta = THETA_THRESHOLD + CartPoleModel.tau * VELOCITY_BOUND
         high = np.array([pos_x, VELOCITY_BOUND, pos_theta, VELOCITY_BOUND])
         self.observation_space = spaces.Box(-high, high, dtype=np.float64)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._task = self.transition_model.params()
 
     @property
@@ -225,3 +213,34 @@ class ContinuousCartPoleEnv(MisTransferEnv):
         draw_segment(img, (track_row - 10, cart_col), top, (200, 140, 60), half_width=2.0)
         fill_disc(img, track_row - 10, cart_col, 2.5, BLACK)
         return img
+
+
+class ContinuousCartPoleEnv(_CartPoleEnv):
+    """
+    Cart-pole with a continuous force and a noisy Euler step (see the module docstring).
+
+    ``gamma = 0.99`` is the documented default discount; registered with ``max_episode_steps=200``.
+
+    :param masscart: cart mass (target 1.0)
+    :param length: pole half-length (target 0.5)
+    :param noise_std: std of the Gaussian noise on the two velocities; ``None`` means 0.05, or 0 when
+        ``pseudo_likelihood_std`` is set. ``noise_std=0`` without pseudo-likelihood is deterministic and
+        ``log_prob`` raises.
+    :param pseudo_likelihood_std: authors'-code option: deterministic steps and a Gaussian pseudo-likelihood
+    :param render_mode: ``None`` or ``"rgb_array"``
+    """
+
+    def __init__(
+        self,
+        masscart: float = 1.0,
+        length: float = 0.5,
+        noise_std: float | None = None,
+        pseudo_likelihood_std: float | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__(render_mode)
+        if noise_std is None:
+            noise_std = 0.05 if pseudo_likelihood_std is None else 0.0
+        self.transition_model = CartPoleModel(masscart, length, noise_std, pseudo_likelihood_std)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._setup()

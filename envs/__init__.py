@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium
 
-from envs.cartpole import CartPoleModel, ContinuousCartPoleEnv
+from envs.cartpole import CartPoleModel, ContinuousCartPoleEnv, DiscreteCartPoleEnv, DiscreteCartPoleModel
 from envs.common import MisTransferEnv, TransitionModel
 from envs.lqg import LQG1DEnv, LQG1DModel, LQREnv, LQRModel
 from envs.minigolf import MinigolfEnv, MinigolfModel
@@ -24,6 +24,7 @@ ENV_IDS: dict[str, tuple[str, int]] = {
     "mistransfer/LQG1D-v0": ("envs.lqg:LQG1DEnv", 20),
     "mistransfer/LQR-v0": ("envs.lqg:LQREnv", 20),
     "mistransfer/ContinuousCartPole-v0": ("envs.cartpole:ContinuousCartPoleEnv", 200),
+    "mistransfer/DiscreteCartPole-v0": ("envs.cartpole:DiscreteCartPoleEnv", 200),
     "mistransfer/Minigolf-v0": ("envs.minigolf:MinigolfEnv", 20),
 }
 
@@ -51,6 +52,8 @@ __all__ = [
     "CartPoleModel",
     "ContinuousCartPoleEnv",
     "CopyStreams",
+    "DiscreteCartPoleEnv",
+    "DiscreteCartPoleModel",
     "LQG1DEnv",
     "LQG1DModel",
     "LQREnv",

@@ -15,6 +15,30 @@ The authors' research code instead steps deterministically and weights with a Ga
 over all four components, ``N(s'; f(s, a), 0.09 I)``: ``pseudo_likelihood_std=0.3`` reproduces this (``noise_std``
 then defaults to, and must be, 0). That ``log_prob`` is *not* the density of the env's transitions (these are
 Dirac), so the resulting importance weights are a heuristic kept only for comparison with the paper.
+
+Discrete actions (:class:`DiscreteCartPoleEnv`, ``mistransfer/DiscreteCartPole-v0``): the same noisy dynamics,
+reward, termination, initial states, horizon and discount with ``Discrete(2)`` actions, a bang-bang force ``-F``
+(action 0) or ``+F`` (action 1). Its model maps the action index to the force and steps with the very
+:meth:`CartPoleModel.deterministic_next`; its density is the continuous one. ``F = 10``, gym's CartPole force
+(the noiseless step is then gymnasium's ``CartPoleEnv`` step), rather than the continuous env's 30: a
+bang-bang policy always pushes at full force, so the force sets how far apart the velocity updates of two tasks
+are. Measured (first episodes of 1000 copies of the target task, undiscounted return = episode length):
+
+==========================  ============  ============
+policy                      F = 10        F = 30
+==========================  ============  ============
+``a = 0`` (θ = 0)           9.4           5.9
+coin flip                   22.1          12.5
+``1[ϑ + ϑ̇ > 0]``            187.1         189.6
+``1[θ·s > 0]``              200.0         200.0
+==========================  ============  ============
+
+with ``θ = (0.1, 0.5, 3, 1)``. Both forces are learnable by a linear policy in 300 episodes (GPOMDP with a logistic
+policy from θ = 0, batches of 10, Adam step 0.3, six seeds: mean length 186 at F = 10, 189 at F = 30). What
+decides is transfer: on target data under ``1[θ·s > 0]`` the mean exact log-ratio per step between the target and
+the source ``(masscart, length) = (0.9, 0.4)`` is -2.6 nats at F = 10 and -24 at F = 30 (it grows as F²; the
+continuous env under a linear-Gaussian policy: about -6), so at F = 30 a source trajectory's density ratio is
+negligible after a step or two, and at F = 10 its weights stay informative over several steps.
 """
 
 import math
@@ -108,7 +132,7 @@ class CartPoleModel(TransitionModel):
 
     def _forces(self, actions: np.ndarray) -> np.ndarray:
         """
-        The force on the cart of each action (the one piece a variant with other actions changes).
+        The force on the cart of each action (the one piece the discrete cart-pole changes).
 
         :param actions: ``(N, 1)`` checked actions
         :return: ``(N,)`` forces ``force_mag * clip(a, -1, 1)``
@@ -164,9 +188,50 @@ class CartPoleModel(TransitionModel):
         return f
 
 
+class DiscreteCartPoleModel(CartPoleModel):
+    """
+    Transition model of :class:`DiscreteCartPoleEnv`: the cart-pole dynamics of :class:`CartPoleModel` with the
+    force ``-force_mag`` for action 0 and ``+force_mag`` for action 1.
+
+    ``actions`` are action indices, shape ``(N, 1)`` or ``(N,)``, floats or integers equal to 0 or 1 (what a
+    buffer stores for a ``Discrete(2)`` space); anything else raises ``ValueError``. The density, the
+    deterministic positions and ``stochastic_coordinates = (1, 3)`` are those of :class:`CartPoleModel`.
+
+    :param masscart: cart mass (> 0)
+    :param length: pole half-length (> 0), as in gym's CartPole
+    :param noise_std: std of the Gaussian noise on the two velocity components (>= 0)
+    """
+
+    #: gym's CartPole force (see the module docstring for why not the continuous env's 30)
+    force_mag = 10.0
+
+    def __init__(self, masscart: float = 1.0, length: float = 0.5, noise_std: float = 0.05) -> None:
+        super().__init__(masscart, length, noise_std)
+
+    def params(self) -> dict[str, Any]:
+        return {"masscart": self.masscart, "length": self.length, "noise_std": self.noise_std}
+
+    def _check(self, obs: Any, actions: Any, next_obs: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        a = np.asarray(actions, dtype=np.float64)
+        if a.ndim == 1:
+            a = a[:, None]
+        s, a, s2 = super()._check(obs, a, next_obs)
+        invalid = ~((a[:, 0] == 0.0) | (a[:, 0] == 1.0))
+        if invalid.any():
+            rows = np.flatnonzero(invalid)
+            raise ValueError(
+                f"actions of the discrete cart-pole must be the action indices 0 (force -{self.force_mag:g}) or 1 "
+                f"(force +{self.force_mag:g}); rows {rows[:5].tolist()} hold {a[rows[:5], 0].tolist()}"
+            )
+        return s, a, s2
+
+    def _forces(self, actions: np.ndarray) -> np.ndarray:
+        return np.where(actions[:, 0] == 1.0, self.force_mag, -self.force_mag)
+
+
 class _CartPoleEnv(MisTransferEnv):
     """
-    What the cart-pole envs share: observations, reward, termination, initial states and
+    What the continuous and the discrete cart-pole share: observations, reward, termination, initial states and
     rendering. Subclasses set ``transition_model`` and ``action_space`` and then call :meth:`_setup`.
     """
 
@@ -243,4 +308,31 @@ class ContinuousCartPoleEnv(_CartPoleEnv):
             noise_std = 0.05 if pseudo_likelihood_std is None else 0.0
         self.transition_model = CartPoleModel(masscart, length, noise_std, pseudo_likelihood_std)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._setup()
+
+
+class DiscreteCartPoleEnv(_CartPoleEnv):
+    """
+    Cart-pole with a bang-bang force: ``Discrete(2)``, action 0 pushes with ``-10``, action 1 with ``+10``
+    (see the module docstring); otherwise the noisy continuous cart-pole.
+
+    ``step`` takes an action index: a Python or numpy integer (gymnasium's ``Discrete`` convention) or a
+    one-element array holding 0 or 1. ``gamma = 0.99``; registered with ``max_episode_steps=200``.
+
+    :param masscart: cart mass (target 1.0)
+    :param length: pole half-length (target 0.5)
+    :param noise_std: std of the Gaussian noise on the two velocities (default 0.05); ``noise_std=0`` is
+        deterministic and ``log_prob`` raises
+    :param render_mode: ``None`` or ``"rgb_array"``
+    """
+
+    action_space: spaces.Discrete  # type: ignore[assignment]
+    transition_model: DiscreteCartPoleModel
+
+    def __init__(
+        self, masscart: float = 1.0, length: float = 0.5, noise_std: float = 0.05, render_mode: str | None = None
+    ) -> None:
+        super().__init__(render_mode)
+        self.transition_model = DiscreteCartPoleModel(masscart, length, noise_std)
+        self.action_space = spaces.Discrete(2)
         self._setup()

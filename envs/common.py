@@ -182,7 +182,7 @@ def deterministic_density_error(what: str) -> ValueError:
     """
     return ValueError(
         f"{what} is deterministic (noise_std=0): a Dirac transition has no density, so log_prob is undefined. "
-        "Use noise_std > 0 (or, for cart-pole, pseudo_likelihood_std)."
+        "Use noise_std > 0 (or, for the continuous cart-pole, pseudo_likelihood_std)."
     )
 
 
@@ -334,7 +334,8 @@ class MisTransferEnv(gym.Env[np.ndarray, np.ndarray]):
         """
         One transition. The action is clipped by the dynamics (SB3's clipping is not relied upon).
 
-        :param action: array of shape ``action_space.shape`` (float32 or float64)
+        :param action: array of shape ``action_space.shape`` (float32 or float64); for a ``Discrete`` space an
+            action index (a Python or numpy integer, or a one-element array), which the model validates
         :return: ``(obs, reward, terminated, truncated, info)``
         """
         if self._state is None:

@@ -91,6 +91,20 @@ def copy_seeds(seed: int | np.random.SeedSequence | None, n: int) -> list[int]:
     return seeds
 
 
+def _action_bounds(space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
+    """
+    :param space: an env's action space
+    :return: its flat float64 bounds; ``±inf`` for a ``Discrete`` space, whose actions are indices that are never
+        clipped (the transition model refuses any value that is not one)
+    """
+    if isinstance(space, gym.spaces.Discrete):
+        return np.full(1, -np.inf), np.full(1, np.inf)
+    return (
+        np.asarray(space.low, dtype=np.float64).reshape(-1),  # type: ignore[attr-defined]
+        np.asarray(space.high, dtype=np.float64).reshape(-1),  # type: ignore[attr-defined]
+    )
+
+
 def _layout(env: gym.Env) -> tuple[Any, ...]:
     return env.observation_space.shape, env.observation_space.dtype, env.action_space.shape
 
@@ -453,15 +467,17 @@ class FirstEpisodes:
                 self.tasks.append(env.unwrapped)  # type: ignore[arg-type]
                 limit = _time_limit(env)
                 limits.append(np.iinfo(np.int64).max if limit is None else limit)
-                lows.append(np.asarray(env.action_space.low, dtype=np.float64).reshape(-1))  # type: ignore[attr-defined]
-                highs.append(np.asarray(env.action_space.high, dtype=np.float64).reshape(-1))  # type: ignore[attr-defined]
+                low, high = _action_bounds(env.action_space)
+                lows.append(low)
+                highs.append(high)
             finally:
                 env.close()
         starts = np.cumsum([0, *counts])
         #: the rows of each task
         self.rows = [slice(int(a), int(b)) for a, b in itertools.pairwise(starts)]
         self.n = int(starts[-1])
-        #: the action bounds of each row's task, ``(n, action_dim)`` (to clip actions as for the single env)
+        #: the action bounds of each row's task, ``(n, action_dim)`` (to clip actions as for the single env;
+        #: ``±inf`` for a ``Discrete`` space)
         self.action_low, self.action_high = (np.repeat(np.stack(b), counts, axis=0) for b in (lows, highs))
         self._obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
         self._action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]

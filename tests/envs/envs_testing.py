@@ -17,6 +17,7 @@ import envs  # noqa: F401  (registers the ids)
 LQG1D = "mistransfer/LQG1D-v0"
 LQR = "mistransfer/LQR-v0"
 CARTPOLE = "mistransfer/ContinuousCartPole-v0"
+DISCRETE_CARTPOLE = "mistransfer/DiscreteCartPole-v0"
 MINIGOLF = "mistransfer/Minigolf-v0"
 
 #: name -> (id, kwargs): every env flavour the checkers and the generic tests run on
@@ -25,6 +26,7 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "lqr": (LQR, {}),
     "cartpole": (CARTPOLE, {}),
     "cartpole_pseudo": (CARTPOLE, {"pseudo_likelihood_std": 0.3}),
+    "discrete_cartpole": (DISCRETE_CARTPOLE, {}),
     "minigolf": (MINIGOLF, {}),
 }
 
@@ -58,6 +60,7 @@ OTHER_TASKS: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     "cartpole": (CARTPOLE, {"masscart": 0.8, "length": 0.3, "noise_std": 0.1}),
     "cartpole_pseudo": (CARTPOLE, {"masscart": 1.2, "length": 0.7, "pseudo_likelihood_std": 0.2}),
+    "discrete_cartpole": (DISCRETE_CARTPOLE, {"masscart": 0.8, "length": 0.3, "noise_std": 0.1}),
     "minigolf": (MINIGOLF, {"putter_length": 0.7, "friction": 0.196, "hole_size": 0.15, "noise_std": 0.2}),
 }
 
@@ -69,11 +72,13 @@ ALL_TASKS: dict[str, tuple[str, dict[str, Any]]] = {
 
 #: (state, unclipped action) probes per family: near the state bounds, with out-of-range actions, mid-range.
 #: LQG states are written for the default bound 10 and scaled to the task's ``max_state`` by ``probes``.
+#: Discrete actions are action indices in a float array of width 1, as the learners' buffers store them.
 PROBES: dict[str, list[tuple[list[float], list[float]]]] = {
     "lqg1d": [([9.0], [0.5]), ([0.5], [20.0]), ([-3.0], [-0.7])],
     # the action dimension is filled in by ``probes`` (2 for the default task, 1 for the other)
     "lqr": [([9.2, -9.6], [0.4]), ([0.0, 1.0], [12.0]), ([-2.0, 3.0], [-0.3])],
     "cartpole": [([0.1, -0.5, 0.05, 0.8], [0.3]), ([-1.0, 1.2, -0.15, -1.5], [-3.0]), ([0.0, 0.0, 0.0, 0.0], [1.0])],
+    "discrete_cartpole": [([0.1, -0.5, 0.05, 0.8], [1.0]), ([-1.0, 1.2, -0.15, -1.5], [0.0]), ([0.0, 0.0, 0.0, 0.0], [1.0])],
     "minigolf": [([10.0], [2.0]), ([15.0], [7.0]), ([0.5], [0.4])],
 }
 
@@ -81,12 +86,12 @@ PROBES: dict[str, list[tuple[list[float], list[float]]]] = {
 def family(name: str) -> str:
     """
     :param name: a key of ``ALL_TASKS``/``CASES``
-    :return: the key of ``PROBES``
+    :return: the key of ``PROBES`` (the longest one in ``name``: "discrete_cartpole", not "cartpole")
     """
-    for fam in PROBES:
-        if fam in name:
-            return fam
-    raise KeyError(name)
+    matches = [fam for fam in PROBES if fam in name]
+    if not matches:
+        raise KeyError(name)
+    return max(matches, key=len)
 
 
 def probes(name: str, env: Any) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -97,13 +102,16 @@ def probes(name: str, env: Any) -> list[tuple[np.ndarray, np.ndarray]]:
     :param env: the unwrapped env of that task
     :return: list of float64 ``(state, action)``
     """
-    act_dim = env.action_space.shape[0]
     fam = family(name)
     scale = env.transition_model.max_state / 10.0 if fam in ("lqg1d", "lqr") else 1.0
     out = []
     for state, action in PROBES[fam]:
         s = scale * np.array(state, dtype=np.float64)
-        a = np.resize(np.array(action, dtype=np.float64), act_dim) * np.linspace(1.0, -1.0, act_dim)
+        if isinstance(env.action_space, gym.spaces.Discrete):
+            a = np.array(action, dtype=np.float64)
+        else:
+            act_dim = env.action_space.shape[0]
+            a = np.resize(np.array(action, dtype=np.float64), act_dim) * np.linspace(1.0, -1.0, act_dim)
         out.append((s, a))
     return out
 
@@ -117,12 +125,16 @@ def make_unwrapped(env_id: str, **kwargs: Any) -> Any:
     return gym.make(env_id, **kwargs).unwrapped
 
 
-def wide_action(space: gym.spaces.Box, rng: np.random.Generator) -> np.ndarray:
+def wide_action(space: gym.spaces.Box | gym.spaces.Discrete, rng: np.random.Generator) -> Any:
     """
     :param space: action space
     :param rng: generator
-    :return: a float64 action uniform on the box widened by its width on both sides (so often out of bounds)
+    :return: a float64 action uniform on the box widened by its width on both sides (so often out of bounds); for a
+        ``Discrete`` space a uniform action index as a numpy integer (gymnasium's convention; there is no "out of
+        bounds" to clip, invalid indices are refused and tested apart)
     """
+    if isinstance(space, gym.spaces.Discrete):
+        return space.start + rng.integers(space.n)
     low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     width = high - low
     return rng.uniform(low - width, high + width)

@@ -9,26 +9,27 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testing import CARTPOLE, CASES, LQG1D, LQR, MINIGOLF, OTHER_TASKS, make_unwrapped, wide_action
+from envs_testing import CARTPOLE, CASES, DISCRETE_CARTPOLE, LQG1D, LQR, MINIGOLF, OTHER_TASKS, make_unwrapped, wide_action
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import envs
 
 # The paper's action ranges (±8 for LQG, [1e-5, 5] for minigolf) are deliberately not [-1, 1]: both checkers
-# recommend a normalised box for these envs only, and nothing else may be emitted.
+# recommend a normalised box for these envs only, and nothing else may be emitted (a Discrete space has no range).
 ACTION_RANGE_WARNINGS = ("recommend using a symmetric and normalized space", "recommend you to use a symmetric and normalized")
-NORMALIZED_ACTIONS = {CARTPOLE}
+NORMALIZED_ACTIONS = {CARTPOLE, DISCRETE_CARTPOLE}
 
 
 def test_registration() -> None:
-    expected = {LQG1D: 20, LQR: 20, CARTPOLE: 200, MINIGOLF: 20}
+    expected = {LQG1D: 20, LQR: 20, CARTPOLE: 200, DISCRETE_CARTPOLE: 200, MINIGOLF: 20}
     for env_id, steps in expected.items():
         spec = gym.spec(env_id)
         assert spec.max_episode_steps == steps
         assert isinstance(spec.entry_point, str) and spec.entry_point.startswith("envs.")
         assert gym.make(env_id).spec.max_episode_steps == steps
     assert set(envs.__all__) >= {"LQG1DEnv", "LQREnv", "ContinuousCartPoleEnv", "MinigolfEnv", "LQRModel", "MinigolfModel"}
+    assert set(envs.__all__) >= {"DiscreteCartPoleEnv", "DiscreteCartPoleModel"}
 
 
 def test_reimport_does_not_warn() -> None:
@@ -61,10 +62,14 @@ def test_env_checkers(case, checker, wrapped) -> None:
 def test_spaces(case) -> None:
     env = make_unwrapped(case[0], **case[1])
     obs_space, act_space = env.observation_space, env.action_space
-    assert obs_space.dtype == np.float64 and act_space.dtype == np.float32
-    for space in (obs_space, act_space):
-        assert np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))
-    assert env.transition_model.obs_dim == obs_space.shape[0] and env.transition_model.act_dim == act_space.shape[0]
+    assert obs_space.dtype == np.float64 and np.all(np.isfinite(obs_space.low)) and np.all(np.isfinite(obs_space.high))
+    if isinstance(act_space, gym.spaces.Discrete):
+        # gymnasium's convention (int64 indices from 0); the model takes one index per row
+        assert case[0] == DISCRETE_CARTPOLE and act_space == gym.spaces.Discrete(2) and env.transition_model.act_dim == 1
+    else:
+        assert act_space.dtype == np.float32 and np.all(np.isfinite(act_space.low)) and np.all(np.isfinite(act_space.high))
+        assert env.transition_model.act_dim == act_space.shape[0]
+    assert env.transition_model.obs_dim == obs_space.shape[0]
     assert isinstance(env.gamma, float)
     assert env.horizon == gym.spec(case[0]).max_episode_steps
 
@@ -96,7 +101,7 @@ def test_step_contract(case) -> None:
     with pytest.raises(ValueError, match="finite"):
         env.step(np.full(env.action_space.shape, np.nan))
     with pytest.raises(ValueError, match="shape"):
-        env.step(np.zeros(env.action_space.shape[0] + 1))
+        env.step(np.zeros(int(np.prod(env.action_space.shape)) + 1))
 
 
 def test_step_before_reset_raises() -> None:
@@ -176,6 +181,8 @@ def test_default_tasks() -> None:
     assert lqr["A"] == lqr["B"] == np.eye(2).tolist() and lqr["Q"] == lqr["R"] == (0.9 * np.eye(2)).tolist()
     assert make_unwrapped(CARTPOLE).task == {"masscart": 1.0, "length": 0.5, "noise_std": 0.05, "pseudo_likelihood_std": None}
     assert make_unwrapped(CARTPOLE, pseudo_likelihood_std=0.3).task["noise_std"] == 0.0
+    assert make_unwrapped(DISCRETE_CARTPOLE).task == {"masscart": 1.0, "length": 0.5, "noise_std": 0.05}
+    assert make_unwrapped(DISCRETE_CARTPOLE).gamma == 0.99
     assert make_unwrapped(MINIGOLF).task == {"putter_length": 1.0, "friction": 0.131, "hole_size": 0.10, "noise_std": 0.3}
     assert make_unwrapped(MINIGOLF).gamma == 1.0 and make_unwrapped(LQG1D).gamma == 0.99 == make_unwrapped(CARTPOLE).gamma
 
@@ -209,6 +216,11 @@ BAD_KWARGS = [
     (CARTPOLE, {"pseudo_likelihood_std": 0.0}, "pseudo_likelihood_std"),
     (CARTPOLE, {"pseudo_likelihood_std": -0.3}, "pseudo_likelihood_std"),
     (CARTPOLE, {"pseudo_likelihood_std": 0.3, "noise_std": 0.05}, "noise_std"),
+    (DISCRETE_CARTPOLE, {"masscart": 0.0}, "masscart"),
+    (DISCRETE_CARTPOLE, {"length": float("nan")}, "length"),
+    (DISCRETE_CARTPOLE, {"length": [0.5, 0.6]}, "length"),
+    (DISCRETE_CARTPOLE, {"noise_std": -0.01}, "noise_std"),
+    (DISCRETE_CARTPOLE, {"noise_std": None}, "noise_std"),
     (MINIGOLF, {"putter_length": 0.0}, "putter_length"),
     (MINIGOLF, {"putter_length": float("inf")}, "putter_length"),
     (MINIGOLF, {"friction": -0.1}, "friction"),
@@ -270,7 +282,7 @@ def test_models_are_picklable_and_shape_checked(case) -> None:
     with pytest.raises(ValueError, match="next_obs"):
         model.log_prob(obs, act, nxt[:-1])
     with pytest.raises(ValueError, match="actions"):
-        model.mean(obs, act[:, :0])
+        model.mean(obs, act.reshape(6, -1)[:, :0])  # (a Discrete space samples (6,) indices; the model takes both)
     with pytest.raises(ValueError, match="obs"):
         model.mean(obs[0], act)
 
@@ -283,6 +295,10 @@ def test_model_attributes() -> None:
     np.testing.assert_array_equal(lqr.A, OTHER_TASKS["lqr"][1]["A"]) and np.testing.assert_array_equal(lqr.B, [[1.0], [0.5]])
     cp = make_unwrapped(CARTPOLE, masscart=0.9, length=0.4).transition_model
     assert (cp.masscart, cp.length, cp.noise_std, cp.pseudo_likelihood_std) == (0.9, 0.4, 0.05, None)
+    dcp = make_unwrapped(DISCRETE_CARTPOLE, masscart=0.9, length=0.4, noise_std=0.1).transition_model
+    assert (dcp.masscart, dcp.length, dcp.noise_std, dcp.force_mag) == (0.9, 0.4, 0.1, 10.0)
+    assert dcp.params() == {"masscart": 0.9, "length": 0.4, "noise_std": 0.1}
+    assert repr(dcp) == "DiscreteCartPoleModel(masscart=0.9, length=0.4, noise_std=0.1)"
     mg = make_unwrapped(MINIGOLF, putter_length=0.8, friction=0.1).transition_model
     assert (mg.putter_length, mg.friction, mg.noise_std) == (0.8, 0.1, 0.3)
     assert envs.LQG1DModel(A=0.9, B=1.1).params() == m.params()
@@ -290,3 +306,4 @@ def test_model_attributes() -> None:
 
 def test_horizon_without_registry() -> None:
     assert envs.LQG1DEnv().horizon == 20 and envs.ContinuousCartPoleEnv().horizon == 200
+    assert envs.DiscreteCartPoleEnv().horizon == 200

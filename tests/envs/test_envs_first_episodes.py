@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testing import CARTPOLE, LQG1D, LQR, MINIGOLF
+from envs_testing import CARTPOLE, DISCRETE_CARTPOLE, LQG1D, LQR, MINIGOLF
 
 import envs  # noqa: F401  (registers the ids)
 from envs.vec_env import FirstEpisodes, _TaskGroup, make_vec_env
@@ -41,6 +41,11 @@ CASES: dict[str, tuple[str, list[dict[str, Any]], list[list[int]]]] = {
         [{"pseudo_likelihood_std": 0.3, "masscart": 0.9}, {"pseudo_likelihood_std": 0.3, "length": 0.7}],
         [[0, 1]],
     ),
+    "discrete_cartpole": (
+        DISCRETE_CARTPOLE,
+        [{"masscart": 0.8, "length": 0.3}, {"masscart": 1.2, "length": 0.6, "max_episode_steps": 30}, {"noise_std": 0.1}],
+        [[0, 1], [2]],
+    ),
     "minigolf": (
         MINIGOLF,
         [
@@ -56,6 +61,8 @@ COPIES = (3, 2, 4)
 
 def _random_actions(env_id: str, n: int, rng: np.random.Generator) -> np.ndarray:
     space = gym.make(env_id).action_space
+    if isinstance(space, gym.spaces.Discrete):  # indices, as SB3 passes them: nothing to clip
+        return space.start + rng.integers(space.n, size=n)
     low, high = np.maximum(space.low, -10.0), np.minimum(space.high, 10.0)
     # also outside the bounds: the dynamics clip, as the single env's do
     return rng.uniform(low - 0.5 * (high - low), high + 0.5 * (high - low), size=(n, *space.shape))
@@ -119,7 +126,7 @@ def test_stepping_a_group_leaves_the_tasks_own_parameters_alone(name: str) -> No
                 assert value.shape == expected.shape and np.array_equal(value, expected), attribute
 
 
-@pytest.mark.parametrize("env_id", [LQG1D, LQR, CARTPOLE, MINIGOLF])
+@pytest.mark.parametrize("env_id", [LQG1D, LQR, CARTPOLE, DISCRETE_CARTPOLE, MINIGOLF])
 def test_declared_row_parameters_are_task_parameters(env_id: str) -> None:
     env = gym.make(env_id).unwrapped
     for source, declared in ((env.transition_model, env.transition_model.row_parameters), (env, env.row_parameters)):
@@ -127,6 +134,17 @@ def test_declared_row_parameters_are_task_parameters(env_id: str) -> None:
             assert key in env.task
             np.testing.assert_array_equal(np.squeeze(getattr(source, attribute)), np.squeeze(env.task[key]))
     assert env.transition_model.row_parameters, f"{env_id} declares no row parameter: its tasks would never share a call"
+
+
+def test_discrete_actions_are_not_clipped() -> None:
+    # Action indices have no bounds to clip to: the bounds are infinite and the model refuses anything but 0 or 1.
+    simulation = FirstEpisodes(DISCRETE_CARTPOLE, [{}, {"masscart": 0.8}], [2, 1], [0, 1])
+    assert simulation.action_low.shape == (3, 1) and np.all(simulation.action_low == -np.inf)
+    assert np.all(simulation.action_high == np.inf)
+    assert np.array_equal(FirstEpisodes(CARTPOLE, [{}], [2], [0]).action_high, np.ones((2, 1)))
+    simulation.reset()
+    with pytest.raises(ValueError, match="action indices 0"):
+        simulation.step(np.array([0, 1, 2]))
 
 
 def test_errors() -> None:

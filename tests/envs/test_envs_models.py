@@ -8,7 +8,17 @@ All seeds are fixed, so a run is deterministic.
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testing import ALL_TASKS, CARTPOLE, LQG1D, LQR, MINIGOLF, make_unwrapped, one_step_outcomes, probes
+from envs_testing import (
+    ALL_TASKS,
+    CARTPOLE,
+    DISCRETE_CARTPOLE,
+    LQG1D,
+    LQR,
+    MINIGOLF,
+    make_unwrapped,
+    one_step_outcomes,
+    probes,
+)
 from scipy import stats
 
 N_MEAN = 20_000
@@ -50,8 +60,8 @@ def test_step_and_sample_have_the_same_distribution(name) -> None:
 
 @pytest.mark.parametrize(
     ("env_id", "kwargs"),
-    [(LQG1D, {}), (LQR, {}), (CARTPOLE, {}), (MINIGOLF, {})],
-    ids=["lqg1d", "lqr", "cartpole", "minigolf"],
+    [(LQG1D, {}), (LQR, {}), (CARTPOLE, {}), (DISCRETE_CARTPOLE, {}), (MINIGOLF, {})],
+    ids=["lqg1d", "lqr", "cartpole", "discrete_cartpole", "minigolf"],
 )
 def test_noiseless_task_has_no_density(env_id, kwargs) -> None:
     env = gym.make(env_id, noise_std=0.0, **kwargs)
@@ -59,7 +69,8 @@ def test_noiseless_task_has_no_density(env_id, kwargs) -> None:
     action = env.action_space.sample()
     next_obs = env.step(action)[0]
     model = env.unwrapped.transition_model
-    s, a, s2 = obs[None], action[None].astype(np.float64), next_obs[None]
+    assert model.deterministic and not gym.make(env_id, **kwargs).unwrapped.transition_model.deterministic
+    s, a, s2 = obs[None], np.asarray(action, dtype=np.float64).reshape(1, -1), next_obs[None]
     # Deterministic steps equal the mean, and log_prob refuses with a message rather than returning NaN or inf.
     np.testing.assert_array_equal(next_obs, model.mean(s, a)[0])
     with pytest.raises(ValueError, match="noise_std=0"):

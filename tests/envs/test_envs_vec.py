@@ -11,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testing import ALL_TASKS, CARTPOLE, CASES, LQG1D, LQR, MINIGOLF, probes
+from envs_testing import ALL_TASKS, CARTPOLE, CASES, DISCRETE_CARTPOLE, LQG1D, LQR, MINIGOLF, probes
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from scipy import stats
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -27,8 +27,13 @@ from sb3_mistransfer.mis_gpomdp.target import describe_target
 ALPHA = 1e-3
 
 
-def random_actions(rng: np.random.Generator, n: int, space: gym.spaces.Box) -> np.ndarray:
-    """Actions well beyond the bounds too (the dynamics must clip them as the single env does)."""
+def random_actions(rng: np.random.Generator, n: int, space: gym.spaces.Box | gym.spaces.Discrete) -> np.ndarray:
+    """
+    Actions well beyond the bounds too (the dynamics must clip them as the single env does); for a ``Discrete`` space
+    uniform int64 indices of shape ``(n,)``, as SB3's algorithms pass them.
+    """
+    if isinstance(space, gym.spaces.Discrete):
+        return space.start + rng.integers(space.n, size=n)
     low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     centre, half = (low + high) / 2.0, (high - low) / 2.0
     return (centre + 1.5 * half * rng.uniform(-1.0, 1.0, size=(n, *space.shape))).astype(np.float32)
@@ -169,6 +174,8 @@ def run_single_episodes(env_id: str, task: dict[str, Any], theta: np.ndarray, n:
 
 
 def policy_action(env_id: str, theta: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    if env_id == DISCRETE_CARTPOLE:  # bang-bang: push right when theta . s plus the same noise is positive
+        return (obs @ theta + math.sqrt(0.1) * rng.standard_normal(obs.shape[0]) > 0.0).astype(np.int64)
     if env_id == MINIGOLF:  # the paper's cubic features [1, s/20, (s/20)^2, (s/20)^3]
         s = obs[:, :1] / 20.0
         features = np.concatenate([np.ones_like(s), s, s**2, s**3], axis=1)
@@ -197,6 +204,7 @@ EPISODE_CASES = {
     "lqg1d": (LQG1D, {}, [-0.4]),
     "lqr": (LQR, {"B": [[1.0], [0.5]]}, [-0.3, -0.2]),
     "cartpole": (CARTPOLE, {}, [0.0, 0.0, 0.0, 0.0]),  # falls after ~10-60 steps
+    "discrete_cartpole": (DISCRETE_CARTPOLE, {}, [0.0, 0.0, 0.0, 0.0]),  # coin flips: falls after ~10-50 steps
     "minigolf": (MINIGOLF, {}, [0.2, 2.0, -1.0, 0.5]),  # a mix of short, holed and lost putts
 }
 

@@ -49,7 +49,7 @@ from sb3_mistransfer.dataset import TrajectoryDataset
 from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.mis_gpomdp import normalize_estimator
-from sb3_mistransfer.zoo.search_space import DEFAULT_ESTIMATORS, Sampler, make_sampler, search_ranges
+from sb3_mistransfer.zoo.search_space import DEFAULT_ESTIMATORS, Sampler, describe_dimension, make_sampler, search_ranges
 from sb3_mistransfer.zoo.sources import SourcesSpecError, load_sources, parse_kwargs_string, parse_sources
 
 #: rl_zoo3 algorithm names registered by :func:`register`
@@ -226,7 +226,7 @@ class MisTransferExperimentManager(ExperimentManager):
         samplers[self.algo] = make_sampler(self.algo, self._hyperparams)
         if self.verbose > 0:
             ranges = search_ranges(self.algo, self._hyperparams)
-            print("Search space: " + ", ".join(f"{name} in [{low:g}, {high:g}]" for name, (low, high, _) in ranges.items()))
+            print("Search space: " + ", ".join(describe_dimension(name, *ranges[name]) for name in ranges))
         try:
             super().hyperparameters_optimization()
         finally:

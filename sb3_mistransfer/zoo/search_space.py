@@ -182,6 +182,13 @@ def search_ranges(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, tuple[
     return ranges
 
 
+def describe_dimension(name: str, low: float, high: float, dimension: Dimension) -> str:
+    """:return: ``"name in [low, high]"``, or ``"name in {a, b}"`` for a categorical dimension"""
+    if dimension.choices is not None:
+        return f"{name} in {{{', '.join(str(c) for c in dimension.choices)}}}"
+    return f"{name} in [{low:g}, {high:g}]"
+
+
 def sample_hyperparameters(trial: "optuna.Trial", algo: str, hyperparams: Mapping[str, Any]) -> dict[str, Any]:
     """
     Sample one configuration, valid for the configured run.

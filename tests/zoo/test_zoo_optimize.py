@@ -15,7 +15,10 @@ LQG = "mistransfer/LQG1D-v0"
 #: cross-fitted PDCV refuses
 SEED = "2"
 #: algo -> the hyperparameters its study searches on the shipped LQG config
-SEARCHED = {"mis_gpomdp": {"learning_rate", "n_min", "ess_min"}, "gpomdp": {"learning_rate", "batch_episodes"}}
+SEARCHED = {
+    "mis_gpomdp": {"learning_rate", "n_min", "ess_min", "offline_steps"},
+    "gpomdp": {"learning_rate", "batch_episodes"},
+}
 
 
 def _optimize_args(algo: str) -> list[str]:
@@ -54,5 +57,8 @@ def test_a_two_trial_study_exits_0_and_writes_its_report(studies: dict[str, Any]
 
 def test_the_study_samples_only_valid_n_min(studies: dict[str, Any]) -> None:
     run = studies["runs"]["mis_gpomdp"].check()
-    assert "Search space: learning_rate in [1e-06, 0.1], n_min in [2, 10], ess_min in [5, 100]" in run.stdout
+    expected = (
+        "Search space: learning_rate in [1e-06, 0.1], n_min in [2, 10], ess_min in [5, 100], offline_steps in {1, 5, 20, auto}"
+    )
+    assert expected in run.stdout
     assert all(int(row["params_n_min"]) >= 2 for row in _report(studies["work"], "mis_gpomdp"))

@@ -191,7 +191,7 @@ class TrustBound:
         family = self.model.policy.density_family()
         per_step = gaussian_log_renyi2(means, family.log_std, self.behaviour_means, self.behaviour_log_std)
         per_trajectory = np.sum(np.where(self.mask[:, :, None], per_step, 0.0), axis=1)  # (N, m)
-        return mixture_log_renyi2(per_trajectory, self.component, self.alpha)
+        return np.asarray(mixture_log_renyi2(per_trajectory, self.component, self.alpha))
 
     def evaluate(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """

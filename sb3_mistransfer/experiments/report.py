@@ -158,6 +158,33 @@ def curves_tables(config: dict[str, Any], runs: dict[str, list[RunRecord]]) -> l
     paired = paired_table(config, runs, budget, window)
     if paired is not None:
         tables.append(paired)
+    if any(np.isfinite(r.column(EVALUATION)).any() for records in runs.values() for r in records):
+        tables.extend(evaluation_tables(config, runs))
+    return tables
+
+
+#: the column of the final policy's return on fresh evaluation episodes
+EVALUATION = "eval_return"
+
+
+def evaluation_tables(config: dict[str, Any], runs: dict[str, list[RunRecord]]) -> list[tuple[str, str]]:
+    """:return: the final policies' returns on fresh episodes, and their paired differences to the baselines"""
+    variants = [k for k in variant_order(config) if runs.get(k) and config["variants"][k]["kind"] == "learner"]
+    rows = [
+        [config["variants"][k]["label"], str(len(runs[k])), _cell([value_at(r, EVALUATION, 0) for r in runs[k]])]
+        for k in variants
+    ]
+    tables = [
+        (
+            "the final policy's mean return on fresh evaluation episodes (higher is better), mean ± Student-t 95% "
+            "half-width over seeds",
+            _table(["variant", "runs", "final policy, fresh episodes"], rows),
+        )
+    ]
+    paired = paired_table({**config, "headline": EVALUATION, "higher_is_better": True}, runs, 0, 0.0)
+    if paired is not None:
+        caption, table = paired
+        tables.append((caption.replace("after 0 target episodes", "of the final policy on fresh episodes"), table))
     return tables
 
 

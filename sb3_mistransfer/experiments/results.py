@@ -293,9 +293,14 @@ def windowed_values(record: RunRecord, column: str, grid: np.ndarray, window: fl
     return np.where(count > 0, windowed, step_values(record, column, grid))
 
 
+#: columns measured once, on the final policy of a run (its last row): their value "at" any budget is that one
+FINAL_COLUMNS = ("eval_return",)
+
+
 def value_at(record: RunRecord, column: str, episodes: float, window: float = 0.0) -> float:
     """
-    The run's value of ``column`` after ``episodes`` target episodes.
+    The run's value of ``column`` after ``episodes`` target episodes (for :data:`FINAL_COLUMNS`, the final
+    policy's value).
 
     :param record: one run
     :param column: CSV column
@@ -304,6 +309,10 @@ def value_at(record: RunRecord, column: str, episodes: float, window: float = 0.
         columns such as ``batch_return``); 0: the step value at ``episodes``
     :return: the value (NaN if undefined)
     """
+    if column in FINAL_COLUMNS:
+        values = record.column(column)
+        finite = values[np.isfinite(values)]
+        return float(finite[-1]) if finite.size else math.nan
     grid = np.array([float(episodes)])
     if window <= 0:
         return float(step_values(record, column, grid)[0])

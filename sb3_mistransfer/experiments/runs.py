@@ -100,13 +100,50 @@ def run_seeds(seed: int) -> tuple[int, int]:
     return int(sources.generate_state(1)[0] >> 1), int(learner.generate_state(1)[0] >> 1)
 
 
+def evaluation_seed(seed: int) -> np.random.SeedSequence:
+    """:return: the evaluation stream of seed index ``seed`` (a third child, independent of :func:`run_seeds`'s)."""
+    return np.random.SeedSequence(int(seed)).spawn(3)[2]
+
+
+def evaluation_return(env: gym.Env, model: MISGPOMDP, episodes: int, seed: np.random.SeedSequence) -> float:
+    """
+    The mean undiscounted return of the model's current (stochastic) policy on fresh episodes of ``env``.
+
+    :param env: a fresh target env
+    :param model: the learner
+    :param episodes: evaluation episodes
+    :param seed: their stream: episode ``k`` is reset with its own child seed, the actions use another child
+    :return: the mean return (NaN if the parameters are not finite)
+    """
+    theta = model.get_policy_params()
+    if not np.all(np.isfinite(theta)):
+        return math.nan
+    sample = model.policy.density_family().sampler(theta)
+    env_seed, action_seed = seed.spawn(2)
+    rng = np.random.default_rng(action_seed)
+    resets = env_seed.generate_state(episodes)
+    low = np.asarray(env.action_space.low, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+    high = np.asarray(env.action_space.high, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+    total = 0.0
+    for k in range(episodes):
+        obs, _ = env.reset(seed=int(resets[k]))
+        done = False
+        while not done:
+            action = sample(np.asarray(obs, dtype=np.float64).reshape(1, -1), rng)[0]
+            clipped = np.clip(action, low, high).reshape(env.action_space.shape)  # type: ignore[arg-type]
+            obs, reward, terminated, truncated, _ = env.step(clipped)
+            total += float(reward)
+            done = bool(terminated or truncated)
+    return total / episodes
+
+
 def target_kwargs(scenario: Scenario, variant: Variant) -> dict[str, Any]:
     """:return: ``gym.make`` kwargs of the variant's target task."""
     return {**scenario.env_kwargs, **variant.env_kwargs}
 
 
 #: the fields of a variant's configuration that determine its results (the others are labels)
-RESULT_FIELDS = ("kind", "env_id", "env_kwargs", "sources", "params")
+RESULT_FIELDS = ("kind", "env_id", "env_kwargs", "sources", "params", "evaluation_episodes")
 
 
 def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
@@ -120,6 +157,7 @@ def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
         "env_id": scenario.env_id,
         "env_kwargs": target_kwargs(scenario, variant),
         "sources": None if variant.sources is None else scenario.sources[variant.sources].config(),
+        "evaluation_episodes": scenario.evaluation_episodes,
     }
     if variant.kind == "exact-gradient":
         config["params"] = {**exact_settings(scenario), **variant.params}
@@ -274,7 +312,17 @@ def learner_rows(job: RunJob, scenario: Scenario, variant: Variant) -> tuple[lis
         status, message = _stopped(error)
         if recorder is not None:
             recorder.finish()
-    return ([] if recorder is None else recorder.rows), status, message, info
+    rows = [] if recorder is None else recorder.rows
+    if scenario.evaluation_episodes and rows:
+        # the final policy on fresh episodes (the batch returns lag behind the policy): the last row's eval_return
+        final = evaluation_return(
+            gym.make(scenario.env_id, **target_kwargs(scenario, variant)), model, scenario.evaluation_episodes,
+            evaluation_seed(job.seed),
+        )  # fmt: skip
+        for row in rows:
+            row["eval_return"] = math.nan
+        rows[-1]["eval_return"] = final
+    return rows, status, message, info
 
 
 def execute(job: RunJob | SourceJob) -> Outcome:

@@ -112,6 +112,8 @@ class Scenario:
     :param kind: ``"curves"`` or ``"step-sizes"`` (final value against the step size)
     :param seconds_per_seed: measured CPU time of one seed (its sources and every runnable variant at the default
         budget, one worker); ``list`` extrapolates the scenario's time from it
+    :param evaluation_episodes: if > 0, the final policy of every learner is evaluated on this many fresh episodes
+        (column ``eval_return`` of the last row)
     """
 
     name: str
@@ -131,6 +133,7 @@ class Scenario:
     checkpoints: tuple[float, ...] = (0.2, 0.5, 1.0)
     kind: str = "curves"
     seconds_per_seed: float | None = None
+    evaluation_episodes: int = 0
 
     def __post_init__(self) -> None:
         keys = [v.key for v in self.variants]
@@ -405,6 +408,78 @@ LQR_STEP_SIZES_SCENARIO = Scenario(
     seconds_per_seed=150.0,
 )
 
+#: learners of the offline-steps sweep: (key, label, estimator, sources, extra params)
+OFFLINE_STEP_LEARNERS: tuple[tuple[str, str, str, str | None, dict[str, Any]], ...] = (
+    ("pdcv-k1", "PDCV, 1 step", "PDCV", "paper", {}),
+    ("pdcv-k5", "PDCV, <= 5 steps", "PDCV", "paper", {"offline_steps": 5}),
+    ("pdcv-k20", "PDCV, <= 20 steps", "PDCV", "paper", {"offline_steps": 20}),
+    ("pdcv-auto", "PDCV, auto", "PDCV", "paper", {"offline_steps": "auto"}),
+    ("pdcv-sr-k1", "PDCV sample reuse, 1 step", "PDCV", None, {}),
+    ("pdcv-sr-k5", "PDCV sample reuse, <= 5 steps", "PDCV", None, {"offline_steps": 5}),
+    ("pdcv-sr-k20", "PDCV sample reuse, <= 20 steps", "PDCV", None, {"offline_steps": 20}),
+    ("pdcv-sr-auto", "PDCV sample reuse, auto", "PDCV", None, {"offline_steps": "auto"}),
+    # PPO-like: several steps on the last batch only (batches of 10, ESS floor at half the batch)
+    (
+        "pd-is-last-k20",
+        "PD-IS last batch only, <= 20 steps",
+        "PD-IS",
+        None,
+        {**{"max_components": 1, "adaptive_batch": False, "batch_episodes": 10, "ess_min": 5}, "offline_steps": 20},
+    ),
+    (
+        "pd-is-last-auto",
+        "PD-IS last batch only, auto",
+        "PD-IS",
+        None,
+        {**{"max_components": 1, "adaptive_batch": False, "batch_episodes": 10, "ess_min": 5}, "offline_steps": "auto"},
+    ),
+    ("gpomdp-10", "GPOMDP (batch 10)", "GPOMDP", None, {"batch_episodes": 10}),
+    ("gpomdp-5", "GPOMDP (batch 5)", "GPOMDP", None, {"batch_episodes": LQR_N_MIN}),
+)
+
+
+def _sweep(
+    learners: Sequence[tuple[str, str, str, str | None, dict[str, Any]]], grids: Mapping[str, Sequence[float]], paper: str
+) -> tuple[Variant, ...]:
+    """Every learner at every step size of the optimizers' grids (``paper``: the key of the paper's point)."""
+    return tuple(
+        Variant(
+            key=step_size_key(key, optimizer, lr),
+            label=f"{label}, {optimizer} {lr:.0e}",
+            role="paper" if step_size_key(key, optimizer, lr) == paper else "control",
+            estimator=estimator,
+            params={"optimizer": optimizer, "learning_rate": lr, **extra},
+            sources=sources,
+            group=label,
+        )
+        for key, label, estimator, sources, extra in learners
+        for optimizer, grid in grids.items()
+        for lr in grid
+    )
+
+
+LQR_OFFLINE_STEPS_SCENARIO = Scenario(
+    name="lqr-offline-steps",
+    title="LQR: several steps per batch on the stored data (offline steps), every learner at every step size",
+    figure="not in the paper (offline steps)",
+    description=(
+        "The LQR transfer setting of Fig. 1 (left); PDCV with 1, at most 5, at most 20 or 'auto' optimizer steps per "
+        "target batch, with the paper's sources and without (sample reuse), PD-IS on the last batch only (PPO-like) "
+        "and both GPOMDP controls, at every step size of the SGD and Adam grids; final |theta - K*| after the budget, "
+        "the best step size per learner, and how often each diverges."
+    ),
+    env_id=LQG_ENV,
+    learner_defaults=LQR_TRANSFER,
+    sources={"paper": LQR_PAPER_SOURCES},
+    variants=_sweep(OFFLINE_STEP_LEARNERS, {"sgd": SGD_STEP_SIZES, "adam": ADAM_STEP_SIZES}, "pdcv-k1@sgd-1e-05"),
+    budget=500,
+    seeds=40,
+    panels=(Panel("distance", "final |theta - K*|", log=True),),
+    headline="distance",
+    higher_is_better=False,
+    kind="step-sizes",
+)
+
 # -- Cart-pole (Section 6.2, Appendix D.2) ----------------------------------------------------------------------------
 
 CARTPOLE_ENV = "mistransfer/ContinuousCartPole-v0"
@@ -521,6 +596,7 @@ CARTPOLE_SCENARIO = Scenario(
     headline="batch_return",
     higher_is_better=True,
     seconds_per_seed=171.0,
+    evaluation_episodes=100,
 )
 
 # -- Minigolf (Section 6.3, Appendix D.3) -----------------------------------------------------------------------------
@@ -585,6 +661,67 @@ MINIGOLF_SCENARIO = Scenario(
     headline="batch_return",
     higher_is_better=True,
     seconds_per_seed=230.0,
+    evaluation_episodes=100,
+)
+
+#: step sizes of the cart-pole and minigolf sweeps (each env with the paper's optimizer)
+CARTPOLE_STEP_SIZES = (3e-4, 1e-3, 3e-3, 1e-2)
+MINIGOLF_STEP_SIZES = (3e-3, 1e-2, 3e-2, 1e-1)
+
+
+def _model_free_sweep(
+    estimator: str, sources: str, n_min: int
+) -> tuple[tuple[str, str, str, str | None, dict[str, Any]], ...]:
+    prefix = estimator.lower()
+    return (
+        (f"{prefix}-ideal", f"{estimator}, ideal models", estimator, sources, {}),
+        (f"{prefix}-ideal-auto", f"{estimator}, ideal models, auto steps", estimator, sources, {"offline_steps": "auto"}),
+        (f"{prefix}-sr", f"{estimator} sample reuse", estimator, None, {}),
+        (f"{prefix}-sr-auto", f"{estimator} sample reuse, auto steps", estimator, None, {"offline_steps": "auto"}),
+        ("gpomdp-10", "GPOMDP (batch 10)", "GPOMDP", None, {"batch_episodes": 10}),
+        (f"gpomdp-{n_min}", f"GPOMDP (batch {n_min})", "GPOMDP", None, {"batch_episodes": n_min}),
+    )
+
+
+CARTPOLE_STEP_SIZES_SCENARIO = replace(
+    CARTPOLE_SCENARIO,
+    name="cartpole-step-sizes",
+    title="Cart-pole: transfer, sample reuse and GPOMDP at every step size, judged on fresh episodes",
+    figure="not in the paper (fair comparison)",
+    description=(
+        "The cart-pole setting of Fig. 2 (left) with exact densities: PD-MIS with the GPOMDP-iterate sources and "
+        "without (sample reuse), each with one step or 'auto' offline steps per batch, and both GPOMDP controls, at "
+        "four SGD step sizes; metric: the mean return of the final policy on 100 fresh episodes."
+    ),
+    sources={"gpomdp-iterates": _cartpole_sources()},
+    variants=_sweep(
+        _model_free_sweep("PD-MIS", "gpomdp-iterates", CARTPOLE_N_MIN), {"sgd": CARTPOLE_STEP_SIZES}, "pd-mis-ideal@sgd-1e-03"
+    ),
+    panels=(Panel("eval_return", "final return on fresh episodes"),),
+    headline="eval_return",
+    kind="step-sizes",
+    evaluation_episodes=100,
+    seconds_per_seed=None,
+)
+
+MINIGOLF_STEP_SIZES_SCENARIO = replace(
+    MINIGOLF_SCENARIO,
+    name="minigolf-step-sizes",
+    title="Minigolf: transfer, sample reuse and GPOMDP at every step size, judged on fresh episodes",
+    figure="not in the paper (fair comparison)",
+    description=(
+        "The minigolf setting of Fig. 2 (right) with exact densities: PDCV with the fixed-policy sources and without "
+        "(sample reuse), each with one step or 'auto' offline steps per batch, and both GPOMDP controls, at four Adam "
+        "step sizes; metric: the mean return of the final policy on 100 fresh episodes."
+    ),
+    variants=_sweep(
+        _model_free_sweep("PDCV", "fixed-policies", MINIGOLF_N_MIN), {"adam": MINIGOLF_STEP_SIZES}, "pdcv-ideal@adam-1e-02"
+    ),
+    panels=(Panel("eval_return", "final return on fresh episodes"),),
+    headline="eval_return",
+    kind="step-sizes",
+    evaluation_episodes=100,
+    seconds_per_seed=None,
 )
 
 SCENARIOS: dict[str, Scenario] = {
@@ -595,8 +732,11 @@ SCENARIOS: dict[str, Scenario] = {
         LQR_DIAGNOSTICS_SCENARIO,
         LQR_SOURCE_DISTANCE_SCENARIO,
         LQR_STEP_SIZES_SCENARIO,
+        LQR_OFFLINE_STEPS_SCENARIO,
         CARTPOLE_SCENARIO,
+        CARTPOLE_STEP_SIZES_SCENARIO,
         MINIGOLF_SCENARIO,
+        MINIGOLF_STEP_SIZES_SCENARIO,
     )
 }
 

@@ -18,10 +18,10 @@ the gradient with the chosen estimator at the current parameters:
   computed from the policies themselves (closed form per stored state, multiplied along each trajectory and
   bounded over the mixture's components: :func:`~sb3_mistransfer.estimators.divergence.mixture_log_renyi2`), not
   from the weights, whose sample statistics look fine exactly where they are least reliable. The search tries
-  ``theta + eta d`` for ``eta`` on the grid ``2^-6 .. 2^6`` (``max_evaluations`` = 13 candidates), then on the
+  ``theta + eta d`` for ``eta`` on the grid ``4^-3 .. 4^3`` (``max_evaluations`` = 7 candidates), then on the
   same grid of negative ``eta`` if none improves the bound (near an optimum the sign of an estimated gradient is
-  noise), and keeps the best; candidates below the ESS floor do not count. If none improves, the step is undone
-  and the batch ends; at most ``max_steps`` steps per batch.
+  noise), and keeps the best; from the second step on, candidates below the ESS floor do not count. If none
+  improves, the step is undone and the batch ends; at most ``max_steps`` steps per batch.
 
 Each step costs about the estimator part of one iteration (the policy's prefix densities on the stored states, the
 estimates) plus, for ``"auto"``, the candidates of the line search; the mixture caches are never rebuilt.
@@ -35,6 +35,8 @@ import numpy as np
 import torch as th
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
+from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS
+from sb3_mistransfer.estimators.control_variates import drop_dependent_column
 from sb3_mistransfer.estimators.divergence import gaussian_log_renyi2, mixture_log_renyi2
 from sb3_mistransfer.mis_gpomdp.estimation import (
     estimate_gradient,
@@ -52,7 +54,7 @@ AUTO_MAX_STEPS = 10
 #: penalty coefficient of the trust bound (``offline_kwargs["penalty"]``)
 DEFAULT_PENALTY = 1.0
 #: candidates per line search at most (``offline_kwargs["max_evaluations"]``)
-DEFAULT_MAX_EVALUATIONS = 13
+DEFAULT_MAX_EVALUATIONS = 7
 _OFFLINE_KEYS = ("max_steps", "penalty", "max_evaluations")
 
 
@@ -152,9 +154,12 @@ class TrustBound:
     ``B(theta) = J_hat(theta) - penalty * sd(R) * sqrt(d_2(theta) / N)`` on the stored data (fixed during a batch),
     evaluated for several parameter vectors at once.
 
-    ``J_hat`` is the plain importance-weighted return estimate of the estimator's weights (per-decision or not; the
-    control variates of CV and PDCV reduce its variance, not its mean, and the line search compares candidates on
-    the same data, so the cheap estimate serves); ``sd(R)`` the standard deviation of the stored discounted returns.
+    ``J_hat`` is the importance-weighted return estimate of the estimator's weights (per-decision or not); for CV
+    and PDCV with its control variates, the mixture components and ``w - 1`` (whose mean is exactly 1 under the
+    mixture), fitted in sample: the mixture columns are fixed during a batch, so every candidate's regression is a
+    projection on their span computed once (Frisch-Waugh-Lovell), and the in-sample fit's small bias does not
+    matter for comparing candidates on the same data. ``sd(R)`` is the standard deviation of the stored discounted
+    returns.
     ``sd(R) * sqrt(d_2 / N)`` is the standard error an importance-sampling estimate from ``N`` trajectories with
     second moment ``d_2`` of its weights would have, so ``penalty = 1`` subtracts one predicted standard error.
 
@@ -169,8 +174,10 @@ class TrustBound:
         self.penalty = penalty
         self.n = len(buffer)
         self.discounted = buffer.discounted_rewards()
-        returns = self.discounted.sum(axis=1)
-        self.return_spread = float(np.std(returns))
+        # the spread of the returns of the policy the data were just collected with: the scale of what the estimate
+        # weights near it (the spread of every stored return counts the worst source policies)
+        latest = buffer.rows_of(buffer.last_target_component())
+        self.return_spread = float(np.std(self.discounted[latest].sum(axis=1)))
         # Each stored step under its own behaviour policy: its mean and log-std, computed once per batch.
         self.behaviour_means = np.zeros((self.n, buffer.horizon, 1, buffer.action_dim))
         self.behaviour_log_std = np.zeros((self.n, 1, 1, buffer.action_dim))
@@ -182,6 +189,42 @@ class TrustBound:
         self.component = buffer.component
         self.alpha = buffer.component_sizes / self.n
         self.settings = model.estimator_settings
+        self.basis = self._control_variate_basis() if self.settings.name in CONTROL_VARIATE_ESTIMATORS else None
+
+    def _control_variate_basis(self) -> np.ndarray:
+        """``(T', N, K)`` orthonormal bases of the mixture control variates' span at each regressed time step."""
+        psi, alpha_groups = self.buffer.control_variates()
+        psi = drop_dependent_column(psi if self.settings.per_decision else psi[:, -1:], alpha_groups)
+        columns = psi.transpose(1, 0, 2)  # (T', N, K)
+        if columns.shape[2] == 0:
+            return columns
+        left, singular, _ = np.linalg.svd(columns, full_matrices=False)
+        # directions carrying no usable regressor (rank deficiency) are dropped, as the estimators' solver does
+        keep = singular > 1e-10 * np.maximum(singular[:, :1], np.finfo(float).tiny)
+        return np.ascontiguousarray(left * keep[:, None, :])
+
+    def _estimates(self, weights: np.ndarray) -> np.ndarray:
+        """``(m,)`` return estimates of ``(N, T, m)`` candidate weights (with control variates for CV and PDCV)"""
+        if self.settings.per_decision:
+            targets, weights_t = weights * self.discounted[:, :, None], weights
+        else:
+            targets = (weights[:, -1] * self.discounted.sum(axis=1)[:, None])[:, None, :]
+            weights_t = weights[:, -1:]
+        if self.basis is None:
+            return targets.sum(axis=1).mean(axis=0)
+        excess = weights_t - 1.0
+        basis, basis_t = self.basis, self.basis.transpose(0, 2, 1)
+
+        def residualize(values: np.ndarray) -> np.ndarray:  # (N, T', m) minus the projection on the mixture span
+            by_time = np.ascontiguousarray(values.transpose(1, 0, 2))  # (T', N, m)
+            return (by_time - basis @ (basis_t @ by_time)).transpose(1, 0, 2)
+
+        y, z = residualize(targets), residualize(excess)
+        scale = np.sum(z * z, axis=0)
+        # w - 1 inside the mixture span (a candidate equal to a behaviour of the target task) adds no regressor
+        usable = scale > 1e-20 * np.sum(excess * excess, axis=0)
+        beta = np.divide(np.sum(z * y, axis=0), scale, out=np.zeros_like(scale), where=usable)
+        return (y - beta[None] * z).sum(axis=1).mean(axis=0)
 
     def log_divergences(self, means: np.ndarray) -> np.ndarray:
         """
@@ -204,10 +247,7 @@ class TrustBound:
         log_weights = log_importance_weights_many(self.settings, self.buffer, log_probs)
         valid = np.all(log_weights <= 700.0, axis=(0, 1)) & ~np.any(np.isnan(log_weights), axis=(0, 1))
         weights = np.exp(np.where(valid, log_weights, -np.inf))
-        if self.settings.per_decision:
-            estimate = np.einsum("itm,it->m", weights, self.discounted) / self.n
-        else:
-            estimate = weights[:, -1] @ self.discounted.sum(axis=1) / self.n
+        estimate = self._estimates(weights)
         log_error = 0.5 * (self.log_divergences(means) - np.log(self.n))
         bound = estimate - self.penalty * self.return_spread * np.exp(np.minimum(log_error, 700.0))
         return np.where(valid, bound, -np.inf), weights
@@ -283,7 +323,10 @@ class InnerLoop:
             self._propose(step.gradient)
             step.candidate = self.policy.get_params()
             if bound is not None:
-                searched = self._line_search(bound, start, self._vector() - start, value)
+                # the first step of a batch is the usual one, searched on the bound only (as for an integer
+                # offline_steps, the ESS floor applies from the second step on)
+                floor = model.ess_min if k > 0 else 0.0
+                searched = self._line_search(bound, start, self._vector() - start, value, floor)
                 if searched is not None:
                     step.step_scale, value, weights = searched
                     step.candidate = self.policy.get_params()
@@ -306,20 +349,20 @@ class InnerLoop:
         return trace
 
     def _line_search(
-        self, bound: TrustBound, start: th.Tensor, direction: th.Tensor, base: float
+        self, bound: TrustBound, start: th.Tensor, direction: th.Tensor, base: float, floor: float
     ) -> tuple[float, float, np.ndarray] | None:
         """
-        The best of ``start + eta * direction`` on the trust bound, ``eta`` on the grid ``2^-m .. 2^m`` around the
-        optimizer's proposal (``2 m + 1 = max_evaluations`` candidates, evaluated at once), then on ``-2^-m ..
-        -2^m`` if none of them beats ``base``: the proposal's scale may be off by orders of magnitude either way (a
+        The best of ``start + eta * direction`` on the trust bound, ``eta`` on the grid ``4^-m .. 4^m`` around the
+        optimizer's proposal (``2 m + 1 = max_evaluations`` candidates, evaluated at once), then on ``-4^-m ..
+        -4^m`` if none of them beats ``base``: the proposal's scale may be off by orders of magnitude either way (a
         tiny or a diverging step size), the grid is not, and near an optimum the estimated gradient's sign is noise.
-        Candidates below the ESS floor (or whose weights overflow) do not count, nor improvements smaller than
+        Candidates below the ESS ``floor`` (or whose weights overflow) do not count, nor improvements smaller than
         :attr:`TrustBound.tolerance`. Leaves the policy at the best candidate when it beats ``base``.
 
         :return: ``(eta, bound, weights)`` of the best candidate, or None when none beats ``base``
         """
         half = (self.settings.max_evaluations - 1) // 2
-        grid = 2.0 ** np.arange(-half, half + 1)
+        grid = 4.0 ** np.arange(-half, half + 1)
         for etas in (grid, -grid):
             candidates = start.numpy()[None, :] + etas[:, None] * direction.numpy()[None, :]
             values, weights = bound.evaluate(candidates)
@@ -327,7 +370,7 @@ class InnerLoop:
             for best in np.argsort(-values):
                 if not values[best] > base + bound.tolerance:
                     break
-                if self.model._ess(weights[:, :, best]) >= self.model.ess_min:
+                if self.model._ess(weights[:, :, best]) >= floor:
                     self._set_vector(start + float(etas[best]) * direction)
                     return float(etas[best]), float(values[best]), np.ascontiguousarray(weights[:, :, best])
         self._set_vector(start)

@@ -123,22 +123,30 @@ def test_without_a_floor_the_cap_ends_the_inner_loop(sources: TrajectoryDataset)
 
 
 def _bound_by_hand(model: MISGPOMDP, theta: np.ndarray, penalty: float) -> float:
-    """The trust bound of docs/mis_gpomdp.md written out for a 1-D linear-Gaussian policy of fixed std."""
+    """
+    The trust bound of docs/mis_gpomdp.md written out for a 1-D linear-Gaussian policy of fixed std: PDCV's return
+    estimate with in-sample control variates (least squares per time step on the mixture columns and w - 1), minus
+    the penalty from the per-trajectory divergence products bounded over the components.
+    """
     buffer = model.trajectory_buffer
     model.set_policy_params(theta)
     weights = model._weights()
     discounted = buffer.discounted_rewards()
-    estimate = np.mean(np.sum(weights * discounted, axis=1))  # PDCV's weights: the per-decision estimate
+    psi, alpha_groups = buffer.control_variates()
+    keep = np.arange(psi.shape[2]) != int(np.argmax(alpha_groups))  # the collinear column
+    estimate = 0.0
+    for t in range(buffer.horizon):
+        y = weights[:, t] * discounted[:, t]
+        design = np.column_stack([psi[:, t][:, keep], weights[:, t] - 1.0])
+        beta, *_ = np.linalg.lstsq(design, y, rcond=None)
+        estimate += float(np.mean(y - design @ beta))
     sigma2 = math.exp(2 * model.policy.get_log_std()[0])
     n = len(buffer)
-    components = buffer.components
     inverse = 0.0
-    for comp in components:
-        rows = range(comp.rows.start, comp.rows.stop)
+    for comp in buffer.components:
         per_trajectory = []
-        for i in rows:
-            steps = buffer.mask[i]
-            states = buffer.observations[i, steps, 0]
+        for i in range(comp.rows.start, comp.rows.stop):
+            states = buffer.observations[i, buffer.mask[i], 0]
             per_trajectory.append(np.exp(np.sum((theta[0] - comp.params[0]) ** 2 * states**2 / sigma2)))
         inverse += (comp.size / n) / np.mean(per_trajectory)
     spread = np.std(discounted.sum(axis=1))
@@ -157,6 +165,14 @@ def test_the_trust_bound_is_the_documented_formula(sources: TrajectoryDataset) -
     # several candidates at once: the same values
     values, _ = bound.evaluate(np.array([[-0.1], [-0.25], [-0.45]]))
     np.testing.assert_allclose(values, [_bound_by_hand(model, np.array([t]), 0.7) for t in (-0.1, -0.25, -0.45)], rtol=1e-9)
+
+
+def test_the_bound_of_a_plain_estimator_uses_the_plain_return_estimate(sources: TrajectoryDataset) -> None:
+    model = MISGPOMDP(LQG, sources=sources, **{**SETTINGS, "estimator": "PD-MIS"})
+    model.learn(3 * 5 * 20)
+    values, weights = TrustBound(model, penalty=0.0).evaluate(np.array([[-0.3]]))
+    discounted = model.trajectory_buffer.discounted_rewards()
+    assert values[0] == pytest.approx(np.mean(np.sum(weights[:, :, 0] * discounted, axis=1)), rel=1e-12)
 
 
 def test_auto_steps_only_where_the_bound_improves(sources: TrajectoryDataset) -> None:

@@ -581,8 +581,9 @@ def test_buffer_reproduces_the_reference_vectors() -> None:
 
 def test_with_the_lqg_env_models() -> None:
     """Integration with the envs package: exact LQG models (incl. bound atoms) and the env's reward function."""
-    gym = pytest.importorskip("gymnasium")
-    pytest.importorskip("envs")
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the mistransfer/* ids; installed with the package, never skipped)
     from sb3_mistransfer.dataset import collect_dataset
     from sb3_mistransfer.models import make_task_model
 

@@ -73,7 +73,8 @@ def test_minigolf_spaces() -> None:
     env = make_unwrapped(MINIGOLF)
     assert env.observation_space.shape == (1,) and env.observation_space.high[0] == 20.0
     assert env.observation_space.low[0] < env.transition_model.min_next_position < 0.0
-    np.testing.assert_allclose(env.action_space.low, 1e-5) and np.testing.assert_allclose(env.action_space.high, 5.0)
+    np.testing.assert_allclose(env.action_space.low, 1e-5)
+    np.testing.assert_allclose(env.action_space.high, 5.0)
 
 
 def test_step_contract(case) -> None:
@@ -280,7 +281,8 @@ def test_model_attributes() -> None:
     m = make_unwrapped(LQG1D, A=0.9, B=1.1).transition_model
     assert (m.A, m.B, m.noise_std, m.max_state, m.max_action) == (0.9, 1.1, 0.3, 10.0, 8.0)
     lqr = make_unwrapped(LQR, **OTHER_TASKS["lqr"][1]).transition_model
-    np.testing.assert_array_equal(lqr.A, OTHER_TASKS["lqr"][1]["A"]) and np.testing.assert_array_equal(lqr.B, [[1.0], [0.5]])
+    np.testing.assert_array_equal(lqr.A, OTHER_TASKS["lqr"][1]["A"])
+    np.testing.assert_array_equal(lqr.B, [[1.0], [0.5]])
     cp = make_unwrapped(CARTPOLE, masscart=0.9, length=0.4).transition_model
     assert (cp.masscart, cp.length, cp.noise_std, cp.pseudo_likelihood_std) == (0.9, 0.4, 0.05, None)
     mg = make_unwrapped(MINIGOLF, putter_length=0.8, friction=0.1).transition_model

@@ -418,10 +418,11 @@ def test_closed_form_gradient_matches_the_spec_reference() -> None:
 
 
 def test_closed_form_gradient_matches_the_lqg_env() -> None:
-    gym = pytest.importorskip("gymnasium")
-    envs = pytest.importorskip("envs")
-    if "mistransfer/LQG1D-v0" not in gym.registry:
-        pytest.skip(f"the envs package found ({envs.__name__}) did not register mistransfer/LQG1D-v0")
+    # Imported here, not skipped: the test extra installs both, so a broken install must fail.
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers mistransfer/LQG1D-v0)
+
     env = gym.make("mistransfer/LQG1D-v0", initial_state_bound=S0_BOUND).unwrapped
     expected = lqg_gradient(THETA, *TARGET, HORIZON, GAMMA, S0_BOUND**2 / 3.0, SIGMA_PI**2)
     assert env.return_gradient(THETA, SIGMA_PI, horizon=HORIZON, gamma=GAMMA) == pytest.approx(expected, rel=1e-10)

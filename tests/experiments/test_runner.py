@@ -1,6 +1,5 @@
 """The runner: resuming, refusing mixed configurations, naming incomplete runs, identical results on every backend."""
 
-import importlib.util
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -200,7 +199,6 @@ def test_process_pool_gives_the_results_of_a_single_process(
     _assert_same_results(in_process_results, out)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the optional ray extra is not installed")
 def test_ray_backend_gives_the_results_of_the_process_backend(
     in_process_results: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -408,8 +408,7 @@ def test_stored_actions_are_the_unclipped_samples() -> None:
 
 @pytest.mark.filterwarnings("ignore:rich is experimental")
 def test_progress_bar() -> None:
-    pytest.importorskip("tqdm")
-    pytest.importorskip("rich")
+    # tqdm and rich come with the test extra: without them progress_bar=True raises ImportError, and the test fails.
     model = MISGPOMDP(LQG, estimator="GPOMDP", batch_episodes=3, seed=0)
     assert model.learn(120, progress_bar=True) is model
     assert model.num_timesteps == 120

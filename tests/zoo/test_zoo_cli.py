@@ -1,7 +1,6 @@
 """End-to-end runs of ``python -m sb3_mistransfer.train`` / ``enjoy`` on every zoo config (in subprocesses)."""
 
 import configparser
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -13,8 +12,6 @@ import zoo_testing
 from zoo_testing import CONFIG_DIR, ZooRun, run_all, run_folder
 
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset
-
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("rl_zoo3") is None, reason="needs the zoo extra (rl_zoo3)")
 
 LQG, CARTPOLE, MINIGOLF = "mistransfer/LQG1D-v0", "mistransfer/ContinuousCartPole-v0", "mistransfer/Minigolf-v0"
 SMALL_SOURCES = ["sources.n_tasks:2", "sources.episodes_per_pair:2"]
@@ -184,7 +181,8 @@ def test_nested_sources_overrides(zoo: dict[str, Any]) -> None:
 
 
 def test_eval_callback_and_tensorboard(zoo: dict[str, Any]) -> None:
-    event_accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    from tensorboard.backend.event_processing import event_accumulator  # the test extra installs tensorboard
+
     _run(zoo, "mis_gpomdp-lqg")
     _, path = _model(zoo, "mis_gpomdp-lqg")
     evaluations = np.load(path / "evaluations.npz")

@@ -1,17 +1,13 @@
 """rl-zoo runs with estimated models: ``model_estimator``, ``model_estimator_kwargs`` and ``source_model_kwargs``."""
 
-import importlib.util
 import textwrap
 from pathlib import Path
 
 import gymnasium as gym
-import pytest
 from zoo_testing import run_folder, run_in_one_process
 
 from sb3_mistransfer import MISGPOMDP
 from sb3_mistransfer.models import DiscreteModelEstimator, GPTransitionModel
-
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("rl_zoo3") is None, reason="needs the zoo extra (rl_zoo3)")
 
 LQG = "mistransfer/LQG1D-v0"
 CONFIG = textwrap.dedent(

@@ -19,10 +19,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 SOURCES = ("setup.py", "setup.cfg", "pyproject.toml", "README.md", "sb3_mistransfer", "envs", "zoo_configs")
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(importlib.util.find_spec("rl_zoo3") is None, reason="needs the zoo extra (rl_zoo3)"),
-]
+pytestmark = pytest.mark.slow
 
 
 def _pip(*args: str, cwd: Path) -> None:

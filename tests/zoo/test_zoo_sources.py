@@ -10,6 +10,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import yaml
 from zoo_testing import CONFIG_DIR
 
 import envs  # noqa: F401
@@ -24,8 +25,6 @@ from sb3_mistransfer.zoo.sources import (
     parse_sources,
     plan_inline,
 )
-
-yaml = pytest.importorskip("yaml")
 
 LQG, CARTPOLE, MINIGOLF = "mistransfer/LQG1D-v0", "mistransfer/ContinuousCartPole-v0", "mistransfer/Minigolf-v0"
 _DROP = object()  # small_spec(key=_DROP) removes the key

@@ -12,6 +12,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
+from sb3_mistransfer.common.seeding import GeneratorState, generator_state
+
 
 class LeanDummyVecEnv(DummyVecEnv):
     """
@@ -23,12 +25,18 @@ class LeanDummyVecEnv(DummyVecEnv):
     copy. Values are exactly ``DummyVecEnv``'s, float32 rewards included, so a run gives the same results with
     either. Dict or Tuple observation spaces use the parent's copies unchanged.
 
+    It also keeps, per sub-env, the state of its ``np_random`` just before its last automatic reset
+    (``episode_start_streams``): a learner resumed after ``save``/``load`` replays that reset to continue exactly
+    where an uninterrupted run would.
+
     :param env_fns: functions that build the sub-envs
     """
 
     def __init__(self, env_fns: list[Any]) -> None:
         super().__init__(env_fns)
         self._flat = self.keys == [None]
+        #: per sub-env: ``np_random`` state before its last automatic reset (``None`` until one happened)
+        self.episode_start_streams: list[GeneratorState | None] = [None] * self.num_envs
 
     def step_wait(self) -> VecEnvStepReturn:
         for env_idx, env in enumerate(self.envs):
@@ -40,6 +48,7 @@ class LeanDummyVecEnv(DummyVecEnv):
             info["TimeLimit.truncated"] = truncated and not terminated
             if done:
                 info["terminal_observation"] = np.array(obs) if self._flat else copy.deepcopy(obs)
+                self.episode_start_streams[env_idx] = generator_state(env.np_random)
                 obs, self.reset_infos[env_idx] = env.reset()
             self.buf_infos[env_idx] = info
             self._save_obs(env_idx, obs)

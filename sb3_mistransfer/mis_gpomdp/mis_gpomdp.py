@@ -1,9 +1,11 @@
 """MISGPOMDP: GPOMDP-style policy gradient that reuses trajectories of other tasks and policies through MIS."""
 
+import io
 import math
 import os
+import pathlib
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from functools import partial
 from typing import Any, ClassVar, TypeVar
 
@@ -21,7 +23,13 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.lean_vec_env import wrap_env
-from sb3_mistransfer.common.seeding import RunSeeds
+from sb3_mistransfer.common.seeding import (
+    RunSeeds,
+    env_stream_states,
+    generator_from_state,
+    generator_state,
+    restore_env_streams,
+)
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.config import (
@@ -130,6 +138,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"LinearPolicy": LinearPolicy}
     policy: LinearPolicy  # type: ignore[assignment]
+    #: random streams saved in the zip that ``load`` has not put back yet (the sub-envs' wait for the next ``learn``)
+    _pending_streams: dict[str, Any] | None
 
     def __init__(
         self,
@@ -230,7 +240,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
     def _setup_model(self) -> None:
         validate_hyperparameters(self)
         self._setup_lr_schedule()
-        self.set_random_seed(self.seed)
+        # ``load`` puts the saved random streams here (see ``save``): the run continues them instead of restarting.
+        saved_streams: dict[str, Any] | None = self.__dict__.pop("_saved_streams", None)
+        self._seed_run(self.seed, seed_envs=saved_streams is None or saved_streams.get("envs") is None)
         policy_kwargs = dict(self.policy_kwargs or {})
         policy_kwargs["optimizer_class"] = optimizer_class(self.optimizer, self.policy_kwargs)
         self.policy = self.policy_class(  # type: ignore[assignment]
@@ -247,6 +259,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._estimated_source_models: dict[str, TransitionModel] = {}
         if self.env is not None:
             self._build_buffer(self._source_datasets())
+        if saved_streams is not None:
+            self._pending_streams = saved_streams
+            self._restore_streams()
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """
@@ -257,15 +272,100 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
         :param seed: the run's seed (None: fresh entropy, nothing else is seeded)
         """
+        self._seed_run(seed)
+
+    def _seed_run(self, seed: int | None, seed_envs: bool = True) -> None:
+        """:meth:`set_random_seed`; ``seed_envs=False`` leaves the env's streams alone (``load`` restores them)."""
         seeds = RunSeeds(seed)
         self._seeds = seeds
         self._action_rng = seeds.generator("policy")
+        self._pending_streams = None
         if seed is None:
             return
         set_random_seed(seed, using_cuda=self.device.type == th.device("cuda").type)
         self.action_space.seed(seeds.integer("action_space"))
-        if self.env is not None:
+        if self.env is not None and seed_envs:
             self.env.seed(seeds.integer("envs"))
+
+    # -- exact resume -------------------------------------------------------------------------------------------
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        SB3's ``save`` (configuration, policy and optimizer; the trajectories go to ``save_dataset``), plus the state
+        of every random stream of the run: the action sampler, the action space, the model estimator and each
+        sub-env's ``np_random``. ``load`` continues them, so ``learn`` after ``load`` (with the dataset given back as
+        ``sources``) gives exactly what ``learn`` would have given without the interruption.
+
+        :param path: file path or file-like object
+        :param exclude: attributes not to save (SB3)
+        :param include: attributes to save that would be excluded (SB3)
+        """
+        self._saved_streams = self._stream_states()
+        try:
+            super().save(path, exclude, include)
+        finally:
+            del self._saved_streams
+
+    def _stream_states(self) -> dict[str, Any]:
+        """The JSON-able state of every random stream (the ones not restored yet after a ``load`` as they were saved)."""
+        pending = self._pending_streams or {}
+        states: dict[str, Any] = {
+            "policy": generator_state(self._action_rng),
+            "action_space": generator_state(self.action_space.np_random),
+            "model_estimator": pending.get("model_estimator"),
+            "envs": pending.get("envs"),
+            "envs_at_episode_start": pending.get("envs_at_episode_start"),
+            "mid_episode": pending.get("mid_episode"),
+        }
+        context = getattr(self.target_model_estimator, "context", None)
+        if context is not None and pending.get("model_estimator") is None:
+            states["model_estimator"] = generator_state(context.rng)
+        if self.env is not None and pending.get("envs") is None:
+            states["envs"] = env_stream_states(self.env)
+            # A sub-env that ended an episode at the end of the last batch already drew the next initial state
+            # (the VecEnv's automatic reset): a resumed run redraws it from the stream as it was before that reset.
+            states["envs_at_episode_start"] = getattr(self.env, "episode_start_streams", None)
+            states["mid_episode"] = None if self._mid_episode is None else self._mid_episode.tolist()
+        return states
+
+    def _restore_streams(self, reset_num_timesteps: bool | None = None) -> None:
+        """
+        Continue the saved streams (from ``load``): the action sampler, action space and model estimator at once,
+        the sub-envs at the next ``learn()`` (``reset_num_timesteps`` given), before the env's next reset.
+        """
+        pending = self._pending_streams
+        if pending is None:
+            return
+        if "policy" in pending:
+            self._action_rng = generator_from_state(pending.pop("policy"))
+            self.action_space.np_random.bit_generator.state = pending.pop("action_space")
+        context = getattr(self.target_model_estimator, "context", None)
+        if context is not None and pending.get("model_estimator") is not None:
+            # after the estimator's refit on the loaded data: later simulations continue the saved stream
+            context.rng.bit_generator.state = pending.pop("model_estimator")
+        if reset_num_timesteps is None or self.env is None:
+            return
+        self._pending_streams = None
+        mid_episode = pending.get("mid_episode")
+        states = pending.get("envs")
+        if not reset_num_timesteps and mid_episode is not None and not any(mid_episode):
+            # An uninterrupted run would go on from the observations of those automatic resets, without a reset.
+            states = pending.get("envs_at_episode_start")
+        if states is None or not restore_env_streams(self.env, states):
+            warnings.warn(
+                f"the random streams of the env ({type(self.env).__name__}) could not be restored from the saved "
+                "model (saved without an env, a different number of sub-envs, or a VecEnv that does not expose "
+                "them): the env is seeded afresh from the run's seed, and learning does not continue exactly as the "
+                "uninterrupted run would",
+                stacklevel=3,
+            )
+            if self.seed is not None:
+                self.env.seed(self._seeds.integer("envs"))
 
     @staticmethod
     def _wrap_env(env: GymEnv | str, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
@@ -657,6 +757,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
+        self._restore_streams(reset_num_timesteps)  # after a load: before the env's next reset
         previous_obs = self._last_obs
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if self._last_obs is not previous_obs:  # the env was reset: every sub-env starts a fresh episode
@@ -726,6 +827,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "target_model_estimator",
             "_action_rng",
             "_seeds",
+            "_pending_streams",
             "_target",
             "_mid_episode",
             "_budget_steps",

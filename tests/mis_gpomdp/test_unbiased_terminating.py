@@ -3,29 +3,52 @@ Unbiasedness of every estimator on the envs whose episodes terminate early (cart
 
 LQG never terminates, so only here can a baseline or a padding rule go wrong: survival to step t depends on the
 earlier actions, and a quantity masked to zero after an episode's end no longer has mean zero. The reference is
-REINFORCE with a leave-one-out trajectory baseline on the target batch, unbiased by construction. Every estimator
-is compared with it *paired*, on the same target episodes of the same replication (the transfer estimators also
-see sources from two other tasks with two other behaviour policies): the z-score of the mean paired difference
-must stay below 4 on every coordinate. Cart-pole's per-episode gradients are heavy-tailed (long episodes
-dominate), so unpaired comparisons would show z ~ 3 without any bias at this size.
+independent of the package (:mod:`mis_gpomdp.raw_rollouts`): target episodes from the raw gymnasium env, the
+linear-Gaussian score written by hand and the on-policy gradient with a leave-one-out mean-reward baseline. Each
+estimator sees that target batch plus sources from two other tasks with two other behaviour policies; its estimate
+is paired with the reference on the same target batch, and the mean of the differences (the estimator's bias) must
+stay within 4 standard errors on every coordinate (:mod:`mis_gpomdp.monte_carlo`). Pairing matters on cart-pole,
+whose per-episode gradients are heavy-tailed (long episodes dominate).
 
-Measured before the fix (GPOMDP's score masked to zero after the end, 300 replications of 10 episodes): minigolf
-z = -8.3 / -9.0 / -7.0 / -4.5, cart-pole z = 11 / 26 / -20 / -29 against REINFORCE; with the frozen score every
-|z| < 1.7.
+Detectable relative bias (4 s.e. of the paired difference over the norm of the true gradient, largest coordinate;
+measured with the tests' seeds), default suite / slow suite:
+
+============  =================  =================
+estimator     cart-pole (150 /   minigolf (400 /
+              500 replications)  2500 replications)
+============  =================  =================
+GPOMDP        0.07 / 0.04        0.10 / 0.04
+REINFORCE     0.10 / 0.06        0.12 / 0.05
+PD-MIS        0.11 / 0.06        0.21 / 0.09
+CV            0.10 / 0.06        0.17 / 0.07
+PDCV          0.09 / 0.05        0.16 / 0.07
+CV, PDCV per  0.11 / 0.06        0.17 / 0.07
+component
+MIS           0.24 / 0.13        0.32 / 0.14
+PD-IS         0.15 / 0.09        0.34 / 0.15
+IS            0.37 / 0.21        0.76 / 0.33
+============  =================  =================
+
+Each bound is asserted (:data:`DETECTABLE`), and each estimator's check is shown to reject a known-biased variant
+(:data:`BIASED`): in-sample baselines and control variates (fitted on the data they are applied to), source
+components whose recorded behaviour std is 20% or 60% off the one their actions were drawn with (wrong weights),
+and GPOMDP with the score masked to zero after an episode's end -- the bug this file was written for (the
+masked rule removed most of the gradient: on 300 replications of 10 episodes, z = -8 on minigolf and up to 29 on
+cart-pole).
 """
+
+from typing import Any
 
 import numpy as np
 import pytest
 
-from mis_gpomdp.terminating_setup import CARTPOLE, CARTPOLE_DISTANT, MINIGOLF, TerminatingProblem
+from mis_gpomdp.monte_carlo import Verdict, check
+from mis_gpomdp.raw_rollouts import SIGMA, Episodes
+from mis_gpomdp.terminating_setup import CARTPOLE, CARTPOLE_DISTANT, MINIGOLF, Replications, Scenario, TerminatingProblem
 
-N_REPS = 300
-VARIANTS = {
-    "REINFORCE": {"estimator": "REINFORCE"},
+UNBIASED: dict[str, dict[str, Any]] = {
     "GPOMDP": {"estimator": "GPOMDP"},
-    "GPOMDP-insample": {"estimator": "GPOMDP", "baseline": "insample"},
-    "GPOMDP-none": {"estimator": "GPOMDP", "baseline": "none"},
-    "REINFORCE-none": {"estimator": "REINFORCE", "baseline": "none"},
+    "REINFORCE": {"estimator": "REINFORCE"},
     "IS": {"estimator": "IS"},
     "PD-IS": {"estimator": "PD-IS"},
     "MIS": {"estimator": "MIS"},
@@ -35,45 +58,138 @@ VARIANTS = {
     "CV-component": {"estimator": "CV", "cv_groups": "component"},
     "PDCV-component": {"estimator": "PDCV", "cv_groups": "component"},
 }
-UNBIASED = [label for label in VARIANTS if label not in ("REINFORCE", "GPOMDP-insample")]
-
-
-def paired_z(values: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Per-coordinate z-score of the mean of ``values - reference`` over paired replications."""
-    difference = values - reference
-    return difference.mean(axis=0) / (difference.std(axis=0, ddof=1) / np.sqrt(difference.shape[0]))
-
-
-SCENARIOS = {"cartpole": CARTPOLE, "cartpole-distant": CARTPOLE_DISTANT, "minigolf": MINIGOLF}
+#: the required power: detectable relative bias per estimator, default suite (slow suite: 0.10 for these)
+REQUIRED = ("GPOMDP", "REINFORCE", "PD-MIS", "CV", "PDCV", "CV-component", "PDCV-component")
+#: label -> (estimator whose check it tests, settings): variants with a known bias
+BIASED: dict[str, tuple[str, dict[str, Any]]] = {
+    "GPOMDP-insample": ("GPOMDP", {"estimator": "GPOMDP", "baseline": "insample"}),
+    "REINFORCE-insample": ("REINFORCE", {"estimator": "REINFORCE", "baseline": "insample"}),
+    "MIS-wrong-std": ("MIS", {"estimator": "MIS", "source_std": 1.6 * SIGMA}),
+    "PD-MIS-wrong-std": ("PD-MIS", {"estimator": "PD-MIS", "source_std": 1.6 * SIGMA}),
+    "CV-wrong-std": ("CV", {"estimator": "CV", "source_std": 1.6 * SIGMA}),
+    "PDCV-wrong-std": ("PDCV", {"estimator": "PDCV", "source_std": 1.6 * SIGMA}),
+}
+#: biases too small for the default suite's power (about 15-20% of the gradient), seen at the slow suite's
+SLOW_BIASED: dict[str, tuple[str, dict[str, Any]]] = {
+    **BIASED,
+    "CV-insample": ("CV", {"estimator": "CV", "cv_fit": "insample"}),
+    "PDCV-insample": ("PDCV", {"estimator": "PDCV", "cv_fit": "insample"}),
+}
+#: scenario -> (replications, seed); the slow suite's sizes in SLOW_SIZES
+SIZES = {"cartpole": (150, 0), "minigolf": (400, 1)}
+SLOW_SIZES = {"cartpole": (500, 2), "minigolf": (2500, 3), "cartpole-distant": (300, 4)}
+SCENARIOS: dict[str, Scenario] = {"cartpole": CARTPOLE, "minigolf": MINIGOLF, "cartpole-distant": CARTPOLE_DISTANT}
+#: the power each check must have (the table of the module docstring, rounded up): scenario -> label -> bound
+DETECTABLE: dict[str, dict[str, float]] = {
+    "cartpole": {"MIS": 0.25, "PD-IS": 0.16, "IS": 0.40},
+    "minigolf": {"MIS": 0.35, "PD-IS": 0.35, "IS": 0.80},
+    "slow": {"MIS": 0.15, "PD-IS": 0.16, "IS": 0.35},
+}
 # Own-component weights of the distant cart-pole sources are degenerate (see terminating_setup.CARTPOLE_DISTANT).
 OWN_COMPONENT_IS = ("IS", "PD-IS")
-CASES = [
-    (name, label) for name in SCENARIOS for label in UNBIASED if not (name == "cartpole-distant" and label in OWN_COMPONENT_IS)
-]
-_ESTIMATES: dict[str, dict[str, np.ndarray]] = {}
+
+_REPLICATIONS: dict[tuple[str, bool], Replications] = {}
 
 
-def estimates_of(name: str) -> dict[str, np.ndarray]:
+def masked_gpomdp(episodes: Episodes, gamma: float) -> np.ndarray:
+    """
+    GPOMDP whose running score is masked to zero after an episode's end (and its leave-one-out optimal baseline
+    fitted on the masked scores): the biased rule the package used to have, written out for the power check.
+    """
+    n, horizon = episodes.rewards.shape
+    alive = np.arange(horizon)[None, :] < episodes.lengths[:, None]
+    scores = episodes.running_scores * alive[..., None]
+    discounted = episodes.rewards * gamma ** np.arange(horizon)
+    squares = scores**2
+    numerator = (squares * discounted[..., None]).sum(axis=0) - squares * discounted[..., None]
+    denominator = squares.sum(axis=0) - squares
+    baseline = np.divide(numerator, denominator, out=np.zeros_like(numerator), where=denominator > 0)
+    return np.einsum("itd,itd->d", discounted[..., None] - baseline, scores) / n
+
+
+def replications(name: str, slow: bool = False) -> Replications:
     """Every variant's estimates on one scenario, computed once per test session."""
-    if name not in _ESTIMATES:
-        labels = {label for case, label in CASES if case == name} | {"REINFORCE"}
-        variants = {label: v for label, v in VARIANTS.items() if label in labels}
-        _ESTIMATES[name] = TerminatingProblem(SCENARIOS[name]).replicate(variants, N_REPS, seed=0)
-    return _ESTIMATES[name]
+    if (name, slow) not in _REPLICATIONS:
+        n_reps, seed = (SLOW_SIZES if slow else SIZES)[name]
+        variants = {label: v for label, v in UNBIASED.items() if name != "cartpole-distant" or label not in OWN_COMPONENT_IS}
+        variants.update({label: v for label, (_, v) in (SLOW_BIASED if slow else BIASED).items()})
+        _REPLICATIONS[name, slow] = TerminatingProblem(SCENARIOS[name]).replicate(variants, n_reps, seed)
+    return _REPLICATIONS[name, slow]
 
 
-@pytest.mark.parametrize(("scenario", "label"), CASES)
-def test_estimator_agrees_with_reinforce_on_paired_episodes(scenario: str, label: str) -> None:
-    estimates = estimates_of(scenario)
-    z = paired_z(estimates[label], estimates["REINFORCE"])
-    assert np.all(np.abs(z) < 4.0), (
-        f"{label}: mean {estimates[label].mean(axis=0)} vs REINFORCE {estimates['REINFORCE'].mean(axis=0)} (paired z {z})"
-    )
+def verdict(data: Replications, label: str) -> Verdict:
+    return check(data.estimates[label], data.gradient, data.reference)
 
 
-@pytest.mark.parametrize("scenario", list(SCENARIOS))
-def test_the_gradient_is_clearly_non_zero(scenario: str) -> None:
-    # A baseline that removes the signal (as the masked one did) is only detectable if there is signal.
-    reference = estimates_of(scenario)["REINFORCE"]
+def required_power(name: str, label: str, slow: bool) -> float:
+    if label in REQUIRED:
+        return 0.10 if slow else 0.25
+    return DETECTABLE["slow" if slow else name][label]
+
+
+def _check_unbiased(name: str, label: str, slow: bool) -> None:
+    result = verdict(replications(name, slow), label)
+    assert result.unbiased, result.describe(f"{name} {label}")
+    assert result.detectable <= required_power(name, label, slow), result.describe(f"{name} {label}: too little power")
+
+
+def _check_rejected(name: str, label: str, slow: bool) -> None:
+    data = replications(name, slow)
+    assert not verdict(data, label).unbiased, verdict(data, label).describe(f"{name} {label} should be rejected")
+    assert verdict(data, SLOW_BIASED[label][0]).unbiased  # and its correct counterpart passes the same check
+
+
+@pytest.mark.parametrize("label", list(UNBIASED))
+@pytest.mark.parametrize("name", list(SIZES))
+def test_estimator_agrees_with_the_independent_reference(name: str, label: str) -> None:
+    _check_unbiased(name, label, slow=False)
+
+
+@pytest.mark.parametrize("label", list(BIASED))
+@pytest.mark.parametrize("name", list(SIZES))
+def test_the_check_rejects_a_known_biased_variant(name: str, label: str) -> None:
+    _check_rejected(name, label, slow=False)
+
+
+@pytest.mark.parametrize("name", list(SIZES))
+def test_the_check_rejects_the_masked_score(name: str) -> None:
+    data = replications(name)
+    masked = np.array([masked_gpomdp(batch, data.gamma) for batch in data.target_batches])
+    assert not check(masked, data.gradient, data.reference).unbiased
+
+
+@pytest.mark.parametrize("name", list(SIZES))
+def test_per_component_control_variates_are_really_per_component(name: str) -> None:
+    # The buffer is built with cv_groups="component" (setting it after load_dataset would change nothing).
+    data = replications(name)
+    for estimator in ("CV", "PDCV"):
+        assert not np.allclose(data.estimates[f"{estimator}-component"], data.estimates[estimator])
+
+
+@pytest.mark.parametrize("name", list(SIZES))
+def test_the_gradient_is_clearly_non_zero(name: str) -> None:
+    # A rule that removes the signal (as the masked one did) is only detectable if there is signal.
+    reference = replications(name).reference
     z_signal = reference.mean(axis=0) / (reference.std(axis=0, ddof=1) / np.sqrt(reference.shape[0]))
-    assert np.max(np.abs(z_signal)) > 8.0, f"REINFORCE's mean gradient is too weak to test against (z {z_signal})"
+    assert np.max(np.abs(z_signal)) > 8.0, f"the reference gradient is too weak to test against (z {z_signal})"
+
+
+SLOW_CASES = [
+    (name, label)
+    for name in SLOW_SIZES
+    for label in UNBIASED
+    if not (name == "cartpole-distant" and label in OWN_COMPONENT_IS)
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "label"), SLOW_CASES)
+def test_estimator_agrees_with_the_independent_reference_at_10_percent(name: str, label: str) -> None:
+    _check_unbiased(name, label, slow=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("label", list(SLOW_BIASED))
+@pytest.mark.parametrize("name", ["cartpole", "minigolf"])
+def test_the_check_rejects_a_known_biased_variant_at_10_percent(name: str, label: str) -> None:
+    _check_rejected(name, label, slow=True)

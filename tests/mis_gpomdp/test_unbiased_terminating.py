@@ -44,7 +44,7 @@ import pytest
 
 from mis_gpomdp.monte_carlo import Verdict, check
 from mis_gpomdp.raw_rollouts import SIGMA, Episodes
-from mis_gpomdp.terminating_setup import CARTPOLE, CARTPOLE_DISTANT, MINIGOLF, Replications, Scenario, TerminatingProblem
+from mis_gpomdp.transfer_problems import CARTPOLE, CARTPOLE_DISTANT, MINIGOLF, Replications, Scenario, TransferProblem
 
 UNBIASED: dict[str, dict[str, Any]] = {
     "GPOMDP": {"estimator": "GPOMDP"},
@@ -69,12 +69,29 @@ BIASED: dict[str, tuple[str, dict[str, Any]]] = {
     "CV-wrong-std": ("CV", {"estimator": "CV", "source_std": 1.6 * SIGMA}),
     "PDCV-wrong-std": ("PDCV", {"estimator": "PDCV", "source_std": 1.6 * SIGMA}),
 }
+#: own-component weights with a wrong source std: on cart-pole's long episodes 60% off makes them degenerate (their
+#: sample mean is then dominated by events no test sees), so IS and PD-IS get 20% there
+OWN_COMPONENT_STD = {"cartpole": 1.2, "minigolf": 1.6}
 #: biases too small for the default suite's power (about 15-20% of the gradient), seen at the slow suite's
 SLOW_BIASED: dict[str, tuple[str, dict[str, Any]]] = {
     **BIASED,
     "CV-insample": ("CV", {"estimator": "CV", "cv_fit": "insample"}),
     "PDCV-insample": ("PDCV", {"estimator": "PDCV", "cv_fit": "insample"}),
 }
+
+
+def biased_variants(name: str, slow: bool) -> dict[str, tuple[str, dict[str, Any]]]:
+    """The known-biased variants checked on scenario ``name``."""
+    variants = dict(SLOW_BIASED if slow else BIASED)
+    if name in OWN_COMPONENT_STD:
+        for estimator in ("IS", "PD-IS"):
+            variants[f"{estimator}-wrong-std"] = (
+                estimator,
+                {"estimator": estimator, "source_std": OWN_COMPONENT_STD[name] * SIGMA},
+            )
+    return variants
+
+
 #: scenario -> (replications, seed); the slow suite's sizes in SLOW_SIZES
 SIZES = {"cartpole": (150, 0), "minigolf": (400, 1)}
 SLOW_SIZES = {"cartpole": (500, 2), "minigolf": (2500, 3), "cartpole-distant": (300, 4)}
@@ -85,7 +102,7 @@ DETECTABLE: dict[str, dict[str, float]] = {
     "minigolf": {"MIS": 0.35, "PD-IS": 0.35, "IS": 0.80},
     "slow": {"MIS": 0.15, "PD-IS": 0.16, "IS": 0.35},
 }
-# Own-component weights of the distant cart-pole sources are degenerate (see terminating_setup.CARTPOLE_DISTANT).
+# Own-component weights of the distant cart-pole sources are degenerate (see transfer_problems.CARTPOLE_DISTANT).
 OWN_COMPONENT_IS = ("IS", "PD-IS")
 
 _REPLICATIONS: dict[tuple[str, bool], Replications] = {}
@@ -112,8 +129,8 @@ def replications(name: str, slow: bool = False) -> Replications:
     if (name, slow) not in _REPLICATIONS:
         n_reps, seed = (SLOW_SIZES if slow else SIZES)[name]
         variants = {label: v for label, v in UNBIASED.items() if name != "cartpole-distant" or label not in OWN_COMPONENT_IS}
-        variants.update({label: v for label, (_, v) in (SLOW_BIASED if slow else BIASED).items()})
-        _REPLICATIONS[name, slow] = TerminatingProblem(SCENARIOS[name]).replicate(variants, n_reps, seed)
+        variants.update({label: v for label, (_, v) in biased_variants(name, slow).items()})
+        _REPLICATIONS[name, slow] = TransferProblem(SCENARIOS[name]).replicate(variants, n_reps, seed)
     return _REPLICATIONS[name, slow]
 
 
@@ -136,7 +153,7 @@ def _check_unbiased(name: str, label: str, slow: bool) -> None:
 def _check_rejected(name: str, label: str, slow: bool) -> None:
     data = replications(name, slow)
     assert not verdict(data, label).unbiased, verdict(data, label).describe(f"{name} {label} should be rejected")
-    assert verdict(data, SLOW_BIASED[label][0]).unbiased  # and its correct counterpart passes the same check
+    assert verdict(data, biased_variants(name, slow)[label][0]).unbiased  # its correct counterpart passes the check
 
 
 @pytest.mark.parametrize("label", list(UNBIASED))
@@ -145,8 +162,7 @@ def test_estimator_agrees_with_the_independent_reference(name: str, label: str) 
     _check_unbiased(name, label, slow=False)
 
 
-@pytest.mark.parametrize("label", list(BIASED))
-@pytest.mark.parametrize("name", list(SIZES))
+@pytest.mark.parametrize(("name", "label"), [(name, label) for name in SIZES for label in biased_variants(name, False)])
 def test_the_check_rejects_a_known_biased_variant(name: str, label: str) -> None:
     _check_rejected(name, label, slow=False)
 
@@ -189,7 +205,14 @@ def test_estimator_agrees_with_the_independent_reference_at_10_percent(name: str
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("label", list(SLOW_BIASED))
-@pytest.mark.parametrize("name", ["cartpole", "minigolf"])
+@pytest.mark.parametrize(("name", "label"), [(name, label) for name in SIZES for label in biased_variants(name, True)])
 def test_the_check_rejects_a_known_biased_variant_at_10_percent(name: str, label: str) -> None:
     _check_rejected(name, label, slow=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(SIZES))
+def test_the_check_rejects_the_masked_score_at_10_percent(name: str) -> None:
+    data = replications(name, slow=True)
+    masked = np.array([masked_gpomdp(batch, data.gamma) for batch in data.target_batches])
+    assert not check(masked, data.gradient, data.reference).unbiased

@@ -1,5 +1,5 @@
 """
-Transfer problems on the envs whose episodes terminate (cart-pole, minigolf), for paired unbiasedness checks.
+Transfer problems on LQG, cart-pole and minigolf, for paired unbiasedness checks of the package's estimators.
 
 Each replication draws source components (other tasks and behaviour parameters, simulated in batches) and a target
 batch at the current parameters through the raw gymnasium env (:mod:`mis_gpomdp.raw_rollouts`). The learner's
@@ -28,7 +28,9 @@ from mis_gpomdp.raw_rollouts import (
     to_dataset,
 )
 from sb3_mistransfer import MISGPOMDP
+from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning
+from sb3_mistransfer.dataset import TrajectoryDataset, task_key
 
 
 @dataclass(frozen=True)
@@ -40,12 +42,26 @@ class Scenario:
     theta: list[float]
     source_tasks: list[dict[str, Any]]
     source_thetas: list[list[float]]
+    target_task: dict[str, Any] = field(default_factory=dict)
     features: str = "identity"
     source_episodes: int = 5
     target_episodes: int = 10
     #: past target batches (at these parameters) stored between the sources and the current batch
     past_thetas: list[list[float]] = field(default_factory=list)
 
+
+# LQG with bounds far away (the closed forms are exact, nothing is clipped); small initial states and more noise
+# keep the per-step likelihood ratios moderate, so the weights have light tails and standard errors are meaningful.
+LQG_INACTIVE = {"max_state": 1e6, "max_action": 1e6, "initial_state_bound": 2.0, "noise_std": 0.5}
+LQG = Scenario(
+    env_id="mistransfer/LQG1D-v0",
+    horizon=5,
+    theta=[-0.3],
+    target_task=LQG_INACTIVE,
+    source_tasks=[{"A": 0.95, "B": 1.05, **LQG_INACTIVE}, {"A": 1.05, "B": 0.92, **LQG_INACTIVE}],
+    source_thetas=[[-0.2], [-0.4]],
+    target_episodes=5,
+)
 
 # theta = [0, 0, 1, 0] lasts 33 steps on average (5-95%: 12-60) and ends early in 86% of episodes. The sources are
 # near the target so that even own-component IS weights are light-tailed (s.d. of the log-weight 0.8): a
@@ -83,7 +99,7 @@ MINIGOLF = Scenario(
     features="minigolf",
 )
 
-#: estimator settings a variant may change (anything else is a data setting: ``cv_groups``, ``source_std``)
+#: estimator settings a variant may change (besides ``policy_std``; the data settings are ``cv_groups``, ``source_std``)
 ESTIMATOR_SETTINGS = ("estimator", "baseline", "cv_fit", "cv_folds")
 DEFAULTS: dict[str, Any] = {"estimator": "PDCV", "baseline": "loo", "cv_fit": "crossfit", "cv_folds": 5}
 
@@ -108,34 +124,59 @@ class Replications:
         return self.reference.mean(axis=0)
 
 
-class TerminatingProblem:
+class TransferProblem:
     """The learner and envs of one scenario; :meth:`replicate` returns every variant's paired estimates."""
 
-    def __init__(self, scenario: Scenario, **learner: Any) -> None:
+    def __init__(self, scenario: Scenario, **buffer_kwargs: Any) -> None:
         """
-        :param learner: further ``MISGPOMDP`` arguments (e.g. ``max_trajectories``)
+        :param buffer_kwargs: further ``TrajectoryBuffer`` arguments (``max_trajectories``, ``max_components``)
         """
         self.scenario = s = scenario
-        self.target_env = gym.make(s.env_id, max_episode_steps=s.horizon)
+        self.target_env = gym.make(s.env_id, max_episode_steps=s.horizon, **s.target_task)
         self.source_envs = [gym.make(s.env_id, max_episode_steps=s.horizon, **task) for task in s.source_tasks]
         self.gamma = float(self.target_env.unwrapped.gamma)  # type: ignore[attr-defined]
         self.features = FEATURES[s.features]
-        self.models: dict[str, MISGPOMDP] = {}
-        self.learner = learner
+        self.models: dict[float, MISGPOMDP] = {}
+        #: buffer arguments (e.g. ``max_trajectories``)
+        self.buffer_kwargs = buffer_kwargs
+        self.task_models = {
+            task_key(s.env_id, env.unwrapped.task): env.unwrapped.transition_model  # type: ignore[attr-defined]
+            for env in (self.target_env, *self.source_envs)
+        }
 
-    def model(self, cv_groups: str) -> MISGPOMDP:
-        """The learner at the scenario's parameters whose buffers group control variates by ``cv_groups``."""
-        if cv_groups not in self.models:
+    def model(self, policy_std: float = SIGMA) -> MISGPOMDP:
+        """The learner at the scenario's parameters, with policy std ``policy_std`` (the data's unless a variant)."""
+        if policy_std not in self.models:
             s = self.scenario
-            self.models[cv_groups] = MISGPOMDP(
+            self.models[policy_std] = MISGPOMDP(
                 "LinearPolicy",
                 self.target_env,
-                policy_kwargs={**POLICY_KWARGS[s.features], "log_std_init": math.log(SIGMA), "theta_init": s.theta},
-                cv_groups=cv_groups,
+                policy_kwargs={**POLICY_KWARGS[s.features], "log_std_init": math.log(policy_std), "theta_init": s.theta},
                 seed=0,
-                **self.learner,
             )
-        return self.models[cv_groups]
+        return self.models[policy_std]
+
+    def buffer(self, dataset: TrajectoryDataset, cv_groups: str = "task") -> TrajectoryBuffer:
+        """The learner's buffer (exact task models) holding ``dataset``, control variates grouped by ``cv_groups``."""
+        u: Any = self.target_env.unwrapped
+        buffer = TrajectoryBuffer(
+            self.scenario.horizon,
+            int(np.prod(self.target_env.observation_space.shape)),  # type: ignore[arg-type]
+            1,
+            self.gamma,
+            task_key(self.scenario.env_id, u.task),
+            u.transition_model,
+            model_resolver=lambda c: self.task_models[c.task_key],
+            target_reward_fn=u.reward_fn,
+            cv_groups=cv_groups,  # type: ignore[arg-type]
+            **self.buffer_kwargs,
+        )
+        with warnings.catch_warnings():
+            # wrong recorded stds are the point of some variants; the cap's eviction notice is expected
+            warnings.simplefilter("ignore", BehaviourPolicyMismatchWarning)
+            warnings.filterwarnings("ignore", "the cap")
+            buffer.add_dataset(dataset)
+        return buffer
 
     def draw(self, rng: np.random.Generator) -> tuple[list[tuple[Episodes, gym.Env, list[float], str]], Episodes]:
         """One replication's batches (sources, past target batches, the current batch) and the current batch."""
@@ -154,9 +195,11 @@ class TerminatingProblem:
 
     def replicate(self, variants: dict[str, dict[str, Any]], n_reps: int, seed: int) -> Replications:
         """
-        :param variants: label -> settings: estimator settings (``estimator``, ``baseline``, ``cv_fit``, ``cv_folds``)
-            and data settings (``cv_groups``; ``source_std``: the behaviour std the source components claim, while
-            their actions are drawn with ``SIGMA`` -- a known way to get wrong weights)
+        :param variants: label -> settings: estimator settings (``estimator``, ``baseline``, ``cv_fit``, ``cv_folds``;
+            ``policy_std``: the learner's policy std, ``SIGMA`` unless a variant scores the actions with another) and
+            data settings (``cv_groups``; ``source_std``: the behaviour std the source components claim while their
+            actions are drawn with ``SIGMA``). Another std than ``SIGMA`` is a known way to get wrong weights or
+            scores.
         :return: the estimates, paired with the reference, over ``n_reps`` replications
         """
         rng = np.random.default_rng(seed)
@@ -175,16 +218,12 @@ class TerminatingProblem:
                         for e, env, theta, origin in parts
                     ]
                 )
-                model = self.model(cv_groups)
-                model.estimator = "PDCV"  # a transfer estimator: the buffer keeps the mixture cache every variant needs
-                with warnings.catch_warnings():
-                    # wrong recorded stds are the point of some variants; the cap's eviction notice is expected
-                    warnings.simplefilter("ignore", BehaviourPolicyMismatchWarning)
-                    warnings.filterwarnings("ignore", "the cap")
-                    model.load_dataset(dataset)
+                buffer = self.buffer(dataset, cv_groups)
                 for label, setting in data_settings.items():
                     if setting != (cv_groups, source_std):
                         continue
+                    model = self.model(variants[label].get("policy_std", SIGMA))
+                    model.trajectory_buffer = buffer
                     for key in ESTIMATOR_SETTINGS:
                         setattr(model, key, variants[label].get(key, DEFAULTS[key]))
                     out[label].append(model.estimate_gradient())

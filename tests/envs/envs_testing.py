@@ -183,3 +183,120 @@ def chi2_pvalue(counts: np.ndarray, probs: np.ndarray) -> float:
     expected = np.asarray(probs, dtype=np.float64) * counts.sum()
     assert expected.min() >= 5.0, "every cell needs >= 5 expected counts for the chi-square approximation"
     return float(stats.chisquare(counts, expected * counts.sum() / expected.sum()).pvalue)
+
+
+# -- the paper's dynamics, rewards and terminations, written out independently of envs/ ---------------------------
+
+#: (state, unclipped action) probes whose outcomes are never clipped to the state bounds (at least 6 noise s.d. away
+#: in every task of ``ALL_TASKS``), so that the noise of a transition can be read back from it; some actions are out
+#: of range (the dynamics clip them)
+SPEC_PROBES: dict[str, list[tuple[list[float], list[float]]]] = {
+    "lqg1d": [([-2.0], [20.0]), ([-1.0], [-0.7]), ([0.5], [0.3])],
+    "lqr": [([0.0, 1.0], [12.0]), ([-2.0, 3.0], [-0.3])],
+    "cartpole": PROBES["cartpole"],
+    "minigolf": PROBES["minigolf"],
+}
+_TAU, _GRAVITY, _POLE_MASS, _FORCE = 0.02, 9.8, 0.1, 30.0  # cart-pole (Sutton-Barto, paper Appendix D.2)
+_BALL_RADIUS, _G_MINIGOLF = 0.02135, 9.81  # minigolf (Appendix D.3)
+
+
+def spec_probes(name: str, env: Any) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:return: the ``SPEC_PROBES`` of task ``name`` shaped for its spaces (as :func:`probes`, without scaling)."""
+    act_dim = env.action_space.shape[0]
+    out = []
+    for state, action in SPEC_PROBES[family(name)]:
+        a = np.resize(np.array(action, dtype=np.float64), act_dim) * np.linspace(1.0, -1.0, act_dim)
+        out.append((np.array(state, dtype=np.float64), a))
+    return out
+
+
+def _lqr_matrices(task: dict[str, Any]) -> tuple[np.ndarray, ...]:
+    """A, B, Q, R of an LQG1D / LQR task as 2-D arrays."""
+    return tuple(np.atleast_2d(np.asarray(task[key], dtype=np.float64)) for key in ("A", "B", "Q", "R"))
+
+
+def _cartpole_drift(task: dict[str, Any], s: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Noise-free Euler step of the Sutton-Barto cart-pole (positions move with the old velocities)."""
+    x, x_dot, theta, theta_dot = s.T
+    force = _FORCE * np.clip(a[:, 0], -1.0, 1.0)
+    total = task["masscart"] + _POLE_MASS
+    half_length = task["length"]
+    temp = (force + _POLE_MASS * half_length * theta_dot**2 * np.sin(theta)) / total
+    theta_acc = (_GRAVITY * np.sin(theta) - np.cos(theta) * temp) / (
+        half_length * (4.0 / 3.0 - _POLE_MASS * np.cos(theta) ** 2 / total)
+    )
+    x_acc = temp - _POLE_MASS * half_length * theta_acc * np.cos(theta) / total
+    return np.stack([x + _TAU * x_dot, x_dot + _TAU * x_acc, theta + _TAU * theta_dot, theta_dot + _TAU * theta_acc], axis=1)
+
+
+def _minigolf_deceleration(task: dict[str, Any]) -> float:
+    return 5.0 / 7.0 * task["friction"] * _G_MINIGOLF
+
+
+def spec_reward(env_id: str, task: dict[str, Any], s: np.ndarray, a: np.ndarray, s2: np.ndarray) -> np.ndarray:
+    """
+    The paper's reward of ``(N,)`` transitions: LQG/LQR ``-(s'Qs + ā'Rā)`` with ``ā`` the clipped action; cart-pole 1;
+    minigolf -1 short (``x' > 0``), 0 holed (``x' >= -(2D - r_b)^2 g / (4 r_b d)``), -100 lost.
+    """
+    if env_id in (LQG1D, LQR):
+        _, _, q, r = _lqr_matrices(task)
+        a_bar = np.clip(a, -task["max_action"], task["max_action"])
+        return -(np.einsum("ni,ij,nj->n", s, q, s) + np.einsum("ni,ij,nj->n", a_bar, r, a_bar))
+    if env_id == CARTPOLE:
+        return np.ones(s.shape[0])
+    x2 = s2[:, 0]
+    holed = (
+        -((2.0 * task["hole_size"] - _BALL_RADIUS) ** 2) * _G_MINIGOLF / (4.0 * _BALL_RADIUS * _minigolf_deceleration(task))
+    )
+    return np.where(x2 > 0.0, -1.0, np.where(x2 >= holed, 0.0, -100.0))
+
+
+def spec_terminal(env_id: str, s2: np.ndarray) -> np.ndarray:
+    """Termination of ``(N,)`` next states: never (LQG), |x| > 2.4 or |angle| > 12 degrees (cart-pole), x' <= 0 (minigolf)."""
+    if env_id in (LQG1D, LQR):
+        return np.zeros(s2.shape[0], dtype=bool)
+    if env_id == CARTPOLE:
+        return (np.abs(s2[:, 0]) > 2.4) | (np.abs(s2[:, 2]) > 12.0 * 2.0 * np.pi / 360.0)
+    return s2[:, 0] <= 0.0
+
+
+def spec_noise(
+    env_id: str, task: dict[str, Any], s: np.ndarray, a: np.ndarray, s2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, Any]:
+    """
+    Read the noise back from ``(N,)`` transitions of unclipped outcomes, with the paper's dynamics.
+
+    :return: ``(noise, residual, law)``: the noise of each stochastic coordinate ``(N, k)``; the residual of the
+        deterministic coordinates ``(N, j)`` (zero for correct dynamics); the law the noise follows (scipy)
+    """
+    if env_id in (LQG1D, LQR):
+        a_mat, b_mat, _, _ = _lqr_matrices(task)
+        a_bar = np.clip(a, -task["max_action"], task["max_action"])
+        noise = (s2 - s @ a_mat.T - a_bar @ b_mat.T) / task["noise_std"]
+        return noise, np.zeros((s.shape[0], 0)), stats.norm()
+    if env_id == CARTPOLE:
+        drift = _cartpole_drift(task, s, a)
+        if task["pseudo_likelihood_std"] is not None:  # deterministic steps
+            return np.zeros((s.shape[0], 0)), s2 - drift, stats.norm()
+        return (s2 - drift)[:, [1, 3]] / task["noise_std"], (s2 - drift)[:, [0, 2]], stats.norm()
+    # x' = x - u^2 / (2 d), u = ā l (1 + eps), eps ~ N(0, sigma^2) truncated to [-1, 1]
+    a_bar = np.clip(a[:, 0], 1e-5, 5.0)
+    speed = np.sqrt(2.0 * _minigolf_deceleration(task) * (s[:, 0] - s2[:, 0]))
+    sigma = task["noise_std"]
+    eps = speed / (a_bar * task["putter_length"]) - 1.0
+    return eps[:, None], np.zeros((s.shape[0], 0)), stats.truncnorm(-1.0 / sigma, 1.0 / sigma, scale=sigma)
+
+
+def assert_follows(noise: np.ndarray, law: Any, label: Any) -> None:
+    """
+    Each column of ``noise`` has the distribution ``law``: Kolmogorov-Smirnov p > 1e-3, and its mean and variance
+    within 4 standard errors of the law's (the variance check sees a noise std about 8% off with 1500 draws).
+    """
+    n = noise.shape[0]
+    for d in range(noise.shape[1]):
+        x = noise[:, d]
+        assert stats.kstest(x, law.cdf).pvalue > 1e-3, (label, d)
+        z_mean = (x.mean() - law.mean()) / (x.std(ddof=1) / np.sqrt(n))
+        centred = (x - x.mean()) ** 2
+        z_var = (centred.mean() - law.var()) / (centred.std(ddof=1) / np.sqrt(n))
+        assert abs(z_mean) < 4.0 and abs(z_var) < 4.0, (label, d, z_mean, z_var)

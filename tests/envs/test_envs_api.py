@@ -1,6 +1,5 @@
 """Registration, checkers, spaces, step contract, validation, determinism and reward functions of every env."""
 
-import copy
 import importlib
 import json
 import pickle
@@ -9,12 +8,29 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testing import CARTPOLE, CASES, LQG1D, LQR, MINIGOLF, OTHER_TASKS, make_unwrapped, wide_action
+from envs_testing import (
+    ALL_TASKS,
+    CARTPOLE,
+    CASES,
+    LQG1D,
+    LQR,
+    MINIGOLF,
+    OTHER_TASKS,
+    assert_follows,
+    make_unwrapped,
+    one_step_outcomes,
+    spec_noise,
+    spec_probes,
+    spec_reward,
+    spec_terminal,
+    wide_action,
+)
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import envs
 
+N_STEP = 1_500
 # The paper's action ranges (±8 for LQG, [1e-5, 5] for minigolf) are deliberately not [-1, 1]: both checkers
 # recommend a normalised box for these envs only, and nothing else may be emitted.
 ACTION_RANGE_WARNINGS = ("recommend using a symmetric and normalized space", "recommend you to use a symmetric and normalized")
@@ -229,7 +245,8 @@ def test_validation(env_id, kwargs, name) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(OTHER_TASKS) + ["default_" + n for n in sorted(CASES)])
-def test_reward_fn_and_is_terminal_match_step(name) -> None:
+def test_rewards_and_terminations_follow_the_paper(name) -> None:
+    # step, reward_fn and is_terminal against the paper's formulas written out in envs_testing (not envs' code)
     env_id, kwargs = OTHER_TASKS[name] if name in OTHER_TASKS else CASES[name.removeprefix("default_")]
     env = make_unwrapped(env_id, **kwargs)
     rng = np.random.default_rng(11)
@@ -243,18 +260,30 @@ def test_reward_fn_and_is_terminal_match_step(name) -> None:
         if terminated or truncated or step % 20 == 19:
             env.reset()
     s, a, s2, r, term = (np.array(col) for col in zip(*rows, strict=True))
-    np.testing.assert_array_equal(env.reward_fn(s, a, s2), r)
-    np.testing.assert_array_equal(env.is_terminal(s2), term)
+    expected_reward, expected_terminal = spec_reward(env_id, env.task, s, a, s2), spec_terminal(env_id, s2)
+    np.testing.assert_allclose(r, expected_reward, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(term, expected_terminal)
+    np.testing.assert_allclose(env.reward_fn(s, a, s2), expected_reward, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(env.is_terminal(s2), expected_terminal)
     assert env.reward_fn(s, a, s2).shape == (len(rows),) and env.is_terminal(s2).dtype == bool
+    if env_id == MINIGOLF:  # short and holed shots occurred (and lost ones in the default task's small hole)
+        assert {-1.0, 0.0} <= set(r.tolist()) and (-100.0 in r) == (name == "default_minigolf")
+    if env_id == CARTPOLE:
+        assert term.any() and not term.all()
 
 
-def test_step_draws_from_transition_model(case) -> None:
-    env = make_unwrapped(case[0], **case[1])
-    env.reset(seed=5)
-    action = wide_action(env.action_space, np.random.default_rng(5))
-    state, rng = env.state, copy.deepcopy(env.np_random)
-    next_obs = env.step(action)[0]
-    np.testing.assert_array_equal(next_obs, env.transition_model.sample(state[None], action[None], rng)[0])
+@pytest.mark.parametrize("name", sorted(ALL_TASKS))
+def test_step_follows_the_paper_dynamics(name) -> None:
+    # The noise read back from step's outcomes with the paper's dynamics (envs_testing) has the paper's law, and the
+    # deterministic coordinates are exactly the paper's.
+    env_id, kwargs = ALL_TASKS[name]
+    env = make_unwrapped(env_id, **kwargs)
+    for i, (state, action) in enumerate(spec_probes(name, env)):
+        outcomes = one_step_outcomes(env, state, action, N_STEP, seed=300 + i)
+        states, actions = np.tile(state, (N_STEP, 1)), np.tile(action, (N_STEP, 1))
+        noise, residual, law = spec_noise(env_id, env.task, states, actions, outcomes)
+        np.testing.assert_allclose(residual, 0.0, atol=1e-12)
+        assert_follows(noise, law, (name, state.tolist(), action.tolist()))
 
 
 def test_models_are_picklable_and_shape_checked(case) -> None:

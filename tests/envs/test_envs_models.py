@@ -1,4 +1,4 @@
-"""Generic statistical checks of every transition model: ``mean`` vs sample means, ``sample`` vs ``step``.
+"""Generic statistical checks of every transition model: ``mean`` vs sample means, ``sample`` vs the paper's dynamics.
 
 Thresholds: means are compared within 4 standard errors (about 60 component comparisons here, so the
 family-wise false-alarm probability of a correct model is below 0.4%); distribution tests use p > 1e-3.
@@ -8,8 +8,18 @@ All seeds are fixed, so a run is deterministic.
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testing import ALL_TASKS, CARTPOLE, LQG1D, LQR, MINIGOLF, make_unwrapped, one_step_outcomes, probes
-from scipy import stats
+from envs_testing import (
+    ALL_TASKS,
+    CARTPOLE,
+    LQG1D,
+    LQR,
+    MINIGOLF,
+    assert_follows,
+    make_unwrapped,
+    probes,
+    spec_noise,
+    spec_probes,
+)
 
 N_MEAN = 20_000
 N_STEP = 1_500
@@ -34,18 +44,18 @@ def test_mean_matches_sample_mean(name) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(ALL_TASKS))
-def test_step_and_sample_have_the_same_distribution(name) -> None:
+def test_sample_follows_the_paper_dynamics(name) -> None:
+    # transition_model.sample (what batched envs, collect_dataset and model estimators draw from) against the
+    # paper's dynamics written out in envs_testing: the noise read back from its draws has the paper's law.
     env_id, kwargs = ALL_TASKS[name]
     env = make_unwrapped(env_id, **kwargs)
     model = env.transition_model
-    for i, (state, action) in enumerate(probes(name, env)):
-        from_step = one_step_outcomes(env, state, action, N_STEP, seed=100 + i)
-        from_model = model.sample(np.tile(state, (N_STEP, 1)), np.tile(action, (N_STEP, 1)), np.random.default_rng(200 + i))
-        for d in range(state.shape[0]):
-            if np.ptp(from_step[:, d]) == 0.0:  # a deterministic component: both sources give one identical value
-                assert np.all(from_model[:, d] == from_step[0, d])
-                continue
-            assert stats.ks_2samp(from_step[:, d], from_model[:, d]).pvalue > 1e-3, (state, action, d)
+    for i, (state, action) in enumerate(spec_probes(name, env)):
+        states, actions = np.tile(state, (N_STEP, 1)), np.tile(action, (N_STEP, 1))
+        draws = model.sample(states, actions, np.random.default_rng(200 + i))
+        noise, residual, law = spec_noise(env_id, env.task, states, actions, draws)
+        np.testing.assert_allclose(residual, 0.0, atol=1e-12)
+        assert_follows(noise, law, (name, state.tolist(), action.tolist()))
 
 
 @pytest.mark.parametrize(

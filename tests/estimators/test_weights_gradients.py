@@ -399,7 +399,12 @@ THETA = -0.4
 TARGET = (1.0, 1.0)
 SOURCES = ((-0.3, 1.05, 0.95), (-0.55, 0.95, 1.05))  # (theta_j, A_j, B_j)
 SIZES = (6, 6, 4)  # two source components, then the target batch at the current theta
-REPETITIONS = 2000
+REPETITIONS = 6500
+#: every estimator of the learner, checked against the closed form; detectable relative bias (4 s.e. / |g|, seed
+#: 2019): MIS 0.16, PD-MIS 0.13, CV 0.10, PDCV 0.08, GPOMDP 0.18, REINFORCE 0.23 (asserted: at most 0.25)
+UNBIASED = ("MIS", "PD-MIS", "CV", "PDCV", "GPOMDP", "REINFORCE")
+#: variants with a known bias, each rejected by the same check
+BIASED = ("CV-insample", "PDCV-insample", "GPOMDP-insample", "REINFORCE-insample", "MIS-wrong-std", "PD-MIS-wrong-std")
 
 
 def lqg_gradient(theta: float, A: float, B: float, horizon: int, gamma: float, m0: float, policy_var: float) -> float:
@@ -428,8 +433,10 @@ def test_closed_form_gradient_matches_the_lqg_env() -> None:
     assert env.return_gradient(THETA, SIGMA_PI, horizon=HORIZON, gamma=GAMMA) == pytest.approx(expected, rel=1e-10)
 
 
-def _log_density(s: np.ndarray, a: np.ndarray, s_next: np.ndarray, theta: float, A: float, B: float) -> np.ndarray:
-    policy = -0.5 * ((a - theta * s) / SIGMA_PI) ** 2 - math.log(SIGMA_PI)
+def _log_density(
+    s: np.ndarray, a: np.ndarray, s_next: np.ndarray, theta: float, A: float, B: float, sigma: float = SIGMA_PI
+) -> np.ndarray:
+    policy = -0.5 * ((a - theta * s) / sigma) ** 2 - math.log(sigma)
     model = -0.5 * ((s_next - A * s - B * a) / NOISE) ** 2 - math.log(NOISE)
     return np.cumsum(policy + model - math.log(2.0 * math.pi), axis=-1)
 
@@ -456,17 +463,21 @@ def lqg_estimates() -> dict[str, np.ndarray]:
     alpha = sizes / n
     log_q = np.stack([_log_density(s, a, s_next, *c) for c in components], axis=-1)  # (R, n, T, M)
     log_mixture = logsumexp(log_q + np.log(sizes), axis=-1)
-    log_w = est.log_balance_weights(_log_density(s, a, s_next, THETA, *TARGET), log_mixture, n)
-    weights = est.weights_from_log(log_w)
+    log_target = _log_density(s, a, s_next, THETA, *TARGET)
+    weights = est.weights_from_log(est.log_balance_weights(log_target, log_mixture, n))
+    # a known error: the sources' behaviour densities with 2.5 times the std their actions were drawn with
+    wrong_q = np.stack([_log_density(s, a, s_next, *c, sigma=2.5 * SIGMA_PI) for c in SOURCES] + [log_q[..., -1]], axis=-1)
+    wrong_weights = est.weights_from_log(est.log_balance_weights(log_target, logsumexp(wrong_q + np.log(sizes), axis=-1), n))
     psi = est.mixture_control_variates(log_q + np.log(sizes), sizes, log_mixture, n)
     discounted = (-0.9 * s**2 - 0.9 * a**2) * GAMMA ** np.arange(HORIZON)
     returns = discounted.sum(axis=-1)
     cumulative = np.cumsum((a - THETA * s) * s / SIGMA_PI**2, axis=-1)[..., None]
     last = comp == len(components) - 1
-    names = ("MIS", "PD-MIS", "CV", "PDCV", "GPOMDP", "REINFORCE", "CV-insample", "GPOMDP-insample")
+    names = (*UNBIASED, *BIASED)
     results: dict[str, list[float]] = {name: [] for name in names}
     for k in range(REPETITIONS):
         w, G, disc, ps, R = weights[k], cumulative[k], discounted[k], psi[k], returns[k]
+        wrong = wrong_weights[k]
         values = {
             "MIS": est.trajectory_gradient(w[:, -1], G[:, -1], R),
             "PD-MIS": est.per_decision_gradient(w, G, disc),
@@ -475,28 +486,37 @@ def lqg_estimates() -> dict[str, np.ndarray]:
             "GPOMDP": est.gpomdp_gradient(G[last], disc[last], baseline="loo"),
             "REINFORCE": est.reinforce_gradient(G[last, -1], R[last], baseline="loo"),
             "CV-insample": est.cv_gradient(w[:, -1], G[:, -1], R, ps[:, -1], alpha, comp, alpha, fit="insample"),
+            "PDCV-insample": est.pdcv_gradient(w, G, disc, ps, alpha, comp, alpha, fit="insample"),
             "GPOMDP-insample": est.gpomdp_gradient(G[last], disc[last], baseline="insample"),
+            "REINFORCE-insample": est.reinforce_gradient(G[last, -1], R[last], baseline="insample"),
+            "MIS-wrong-std": est.trajectory_gradient(wrong[:, -1], G[:, -1], R),
+            "PD-MIS-wrong-std": est.per_decision_gradient(wrong, G, disc),
         }
         for name, value in values.items():
             results[name].append(float(value[0]))
     return {name: np.array(values) for name, values in results.items()}
 
 
-def _z_score(values: np.ndarray) -> float:
+def _check(values: np.ndarray) -> tuple[float, float]:
+    """:return: z-score of the mean against the exact gradient, and the detectable relative bias (4 s.e. / |g|)."""
     exact = lqg_gradient(THETA, *TARGET, HORIZON, GAMMA, S0_BOUND**2 / 3.0, SIGMA_PI**2)
-    return float((values.mean() - exact) / (values.std(ddof=1) / math.sqrt(values.shape[0])))
+    se = values.std(ddof=1) / math.sqrt(values.shape[0])
+    return float((values.mean() - exact) / se), float(4.0 * se / abs(exact))
 
 
-@pytest.mark.parametrize("name", ["MIS", "PD-MIS", "CV", "PDCV", "GPOMDP", "REINFORCE"])
+@pytest.mark.parametrize("name", UNBIASED)
 def test_estimators_are_unbiased_on_lqg(lqg_estimates: dict[str, np.ndarray], name: str) -> None:
-    z = _z_score(lqg_estimates[name])
+    z, detectable = _check(lqg_estimates[name])
     assert abs(z) < 4.0, f"{name}: mean deviates from the exact gradient by {z:.1f} standard errors"
+    assert detectable <= 0.25, f"{name}: the check only detects a bias of {detectable:.0%} of the gradient"
 
 
-def test_the_unbiasedness_test_has_power(lqg_estimates: dict[str, np.ndarray]) -> None:
-    # The in-sample fits are known to shrink the estimate towards zero: the same check must see it.
-    assert _z_score(lqg_estimates["CV-insample"]) > 4.0
-    assert _z_score(lqg_estimates["GPOMDP-insample"]) > 4.0
+@pytest.mark.parametrize("name", BIASED)
+def test_the_unbiasedness_test_has_power(lqg_estimates: dict[str, np.ndarray], name: str) -> None:
+    # In-sample fits shrink the estimate towards zero, wrong behaviour densities bias the weights: the same check
+    # must see it.
+    z, _ = _check(lqg_estimates[name])
+    assert abs(z) >= 4.0, f"{name} (biased) passed the unbiasedness check: z = {z:.1f}"
 
 
 def test_control_variates_reduce_variance_on_lqg(lqg_estimates: dict[str, np.ndarray]) -> None:

@@ -1,6 +1,6 @@
 """
 Slow: sample efficiency on the paper's 1-D LQG transfer setting (5 random source tasks per seed, paper
-hyper-parameters, 8 seeds). Run with ``python -m pytest -m slow``.
+hyper-parameters, 12 seeds, 500 target episodes). Run with ``python -m pytest -m slow``.
 """
 
 import numpy as np

@@ -1,6 +1,7 @@
 """
-SB3 contract of MISGPOMDP: call forms, callbacks, whole-episode batches, save/load, determinism, batch sizes,
-logging and the other shipped environments.
+SB3 contract of MISGPOMDP: call forms, callbacks, whole-episode batches, save/load, determinism, batch sizes and
+logging. (Learning on cart-pole and minigolf is checked for results elsewhere: the gradient inside ``learn()``
+against an independent reference in ``test_unbiased_capped``, exact continuation after ``load`` in ``test_resume``.)
 
 Everything runs a few iterations on small budgets with fixed seeds.
 """
@@ -35,10 +36,8 @@ from sb3_mistransfer.mis_gpomdp.estimation import estimation_rows
 
 LQG = "mistransfer/LQG1D-v0"
 CARTPOLE = "mistransfer/ContinuousCartPole-v0"
-MINIGOLF = "mistransfer/Minigolf-v0"
 LQG_T = 20
 TRANSFER_ESTIMATORS = ("IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV")
-MINIGOLF_POLICY = {"features": "polynomial", "degree": 3, "scale": 20, "bias": True}
 
 
 @pytest.fixture(scope="module")
@@ -793,49 +792,6 @@ def test_logged_values_belong_to_their_iteration(tmp_path: Path, lqg_sources: Tr
         # the rollout statistics cover the target episodes collected up to this iteration
         collected = target_rows & (np.arange(len(data)) < seen["n_trajectories"])
         assert float(row["rollout/ep_rew_mean"]) == pytest.approx(returns[collected].mean(), rel=1e-6)
-
-
-# -- other environments ---------------------------------------------------------------------------------------------
-
-
-def test_short_run_on_cartpole(cartpole_sources: TrajectoryDataset) -> None:
-    model = MISGPOMDP(CARTPOLE, sources=cartpole_sources, n_min=3, ess_min=5, learning_rate=1e-3, seed=0)
-    assert model.get_policy_params().shape == (4,)
-    run_iterations(model, 2)
-    theta = model.get_policy_params()
-    assert np.all(np.isfinite(theta)) and np.any(theta != 0)
-    buffer = model.trajectory_buffer
-    assert buffer.n_components == cartpole_sources.n_components + 2
-    assert buffer.n_target_components == 2
-    assert np.all(np.isfinite(model.estimate_gradient()))
-
-
-def test_short_run_on_minigolf() -> None:
-    sources = collect_dataset(
-        MINIGOLF,
-        tasks=[{"friction": 0.1}, {"putter_length": 0.9}],
-        policy_params=[[0.5, 1.0, 0.0, 0.0]],
-        episodes_per_pair=3,
-        seed=2,
-        policy_kwargs=MINIGOLF_POLICY,
-    )
-    model = MISGPOMDP(
-        MINIGOLF,
-        sources=sources,
-        policy_kwargs={**MINIGOLF_POLICY, "theta_init": [0.5, 1.0, 0.0, 0.0]},
-        optimizer="adam",
-        learning_rate=1e-2,
-        n_min=3,
-        ess_min=5,
-        seed=0,
-    )
-    assert model.get_policy_params().shape == (4,)
-    run_iterations(model, 2)
-    theta = model.get_policy_params()
-    assert np.all(np.isfinite(theta))
-    assert not np.array_equal(theta, [0.5, 1.0, 0.0, 0.0])
-    assert model.trajectory_buffer.n_target_components == 2
-    assert np.all(np.isfinite(model.estimate_gradient()))
 
 
 class Counter(BaseCallback):

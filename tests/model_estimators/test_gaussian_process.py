@@ -237,7 +237,10 @@ def test_gp_sample_follows_the_declared_structure() -> None:
     truth = model.deterministic_next(obs[:5], actions[:5])
     np.testing.assert_allclose(draws[:, :, [0, 2]].std(axis=0), 0.0, atol=1e-12)  # deterministic coordinates
     np.testing.assert_allclose(draws[:, :, [0, 2]].mean(axis=0), truth[:, [0, 2]], atol=2e-3)
-    np.testing.assert_allclose(draws[:, :, [1, 3]].std(axis=0), 0.05, rtol=0.25)  # 400 draws: s.e. 3.5 %
+    # the velocities' spread is the fitted noise: the std of 400 Gaussian draws has a relative s.e. of 1/sqrt(800)
+    np.testing.assert_allclose(
+        draws[:, :, [1, 3]].std(axis=0, ddof=1), np.broadcast_to(fitted.noise_std, (5, 2)), rtol=4.0 / np.sqrt(800)
+    )
 
 
 def test_bad_structures_are_refused() -> None:

@@ -10,6 +10,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from scipy.special import logsumexp
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
@@ -57,13 +58,11 @@ def lqg_history(lqg_sources: TrajectoryDataset) -> TrajectoryDataset:
     return model.dataset()
 
 
-@pytest.mark.parametrize("estimator", TRANSFER_ESTIMATORS)
-@pytest.mark.parametrize("variant", list(MODEL_ESTIMATORS))
-def test_every_estimator_runs_with_every_model_estimator(estimator: str, variant: str, lqg_sources: TrajectoryDataset) -> None:
+def _learner(variant: str, estimator: str, sources: TrajectoryDataset, seed: int) -> MISGPOMDP:
     name, kwargs, source_models = MODEL_ESTIMATORS[variant]
-    model = MISGPOMDP(
+    return MISGPOMDP(
         LQG,
-        sources=lqg_sources,
+        sources=sources,
         estimator=estimator,
         model_estimator=name,
         model_estimator_kwargs={**kwargs, "n_sim": 5} if name in ("discrete", "rkhs") else kwargs or None,
@@ -72,12 +71,33 @@ def test_every_estimator_runs_with_every_model_estimator(estimator: str, variant
         ess_min=6,
         cv_folds=2,
         policy_kwargs={"theta_init": [-0.2]},
-        seed=1,
+        seed=seed,
     )
+
+
+# The MSE-aware estimator re-draws its simulations when it is rebuilt, so a refit is not expected to be identical.
+DETERMINISTIC_FITS = [v for v in MODEL_ESTIMATORS if v != "rkhs"]
+
+
+@pytest.mark.parametrize("estimator", TRANSFER_ESTIMATORS)
+@pytest.mark.parametrize("variant", DETERMINISTIC_FITS)
+def test_every_estimator_with_every_model_estimator_matches_a_fit_on_the_learned_data(
+    estimator: str, variant: str, lqg_sources: TrajectoryDataset
+) -> None:
+    # After learn() updated the model estimator batch by batch, the estimate is the one of a learner built from
+    # scratch on the same data: the incremental updates and cache columns lose nothing. With the discrete estimator
+    # (the true model among its candidates) it is also exactly the ideal model's.
+    model = _learner(variant, estimator, lqg_sources, seed=1)
     model.learn(120)
     assert model._n_updates >= 1
-    assert np.all(np.isfinite(model.estimate_gradient())) and np.isfinite(model.effective_sample_size())
-    assert np.isfinite(model.get_policy_params()).all()
+    fresh = _learner(variant, estimator, model.dataset(), seed=1)
+    fresh.set_policy_params(model.get_policy_params())
+    np.testing.assert_allclose(model.estimate_gradient(), fresh.estimate_gradient(), rtol=1e-9, atol=1e-12)
+    if variant == "discrete":
+        ideal = MISGPOMDP(LQG, sources=model.dataset(), estimator=estimator, cv_folds=2, seed=1)
+        ideal.set_policy_params(model.get_policy_params())
+        assert model.target_model_estimator.candidates[model.target_model_estimator.chosen] == {"A": 1.0, "B": 1.0}
+        np.testing.assert_allclose(model.estimate_gradient(), ideal.estimate_gradient(), rtol=1e-9, atol=1e-12)
 
 
 def _relative_errors(history: TrajectoryDataset, n_sources: int, batches: int, variant: tuple) -> tuple[float, float]:
@@ -109,6 +129,11 @@ def _relative_errors(history: TrajectoryDataset, n_sources: int, batches: int, v
     return float(np.abs(w_est - w_ideal).sum() / w_ideal.sum()), float(np.abs(g_est - g_ideal).sum() / np.abs(g_ideal).sum())
 
 
+def _nearby_task(offset: float, source_models: str) -> tuple[str, dict[str, Any], str]:
+    """A variant whose target model is the exact model of the task ``A = 1 + offset`` (a single discrete candidate)."""
+    return ("discrete", {"candidates": [{"A": 1.0 + offset, "B": 1.0}]}, source_models)
+
+
 @pytest.mark.parametrize(
     "variant",
     [
@@ -129,10 +154,14 @@ def test_estimates_approach_the_ideal_ones_as_target_data_grow(
     if variant[0] == "discrete":  # the posterior is on the true candidate after one batch: exactly the ideal weights
         np.testing.assert_allclose(weight_errors, 0.0, atol=1e-12)
         return
-    # Measured: weights 0.37 / 0.33 / 0.33 -> 0.13 -> 0.02-0.03 (gp, rkhs, gp with estimated sources against the ideal
-    # target with the same estimated sources; seeds 1-3 of the data: 0.18-0.46 -> 0.09-0.18 -> 0.02-0.03).
-    assert weight_errors[0] > weight_errors[1] > weight_errors[2] and weight_errors[2] < 0.06
-    assert gradient_errors[2] < 0.6 * gradient_errors[0]
+    # Converging: each refit on more target data is closer to the ideal weights, and after 16 batches the estimated
+    # model is better than knowing the target's dynamics up to a small error: its weights are closer to the ideal
+    # ones than those of the exact model of a task 2% away (A = 1.02), its gradient closer than that of a task 5% away.
+    wrong_weights, _ = _relative_errors(lqg_history, lqg_sources.n_components, 16, _nearby_task(0.02, variant[2]))
+    _, wrong_gradient = _relative_errors(lqg_history, lqg_sources.n_components, 16, _nearby_task(0.05, variant[2]))
+    assert weight_errors[0] > weight_errors[1] > weight_errors[2]
+    assert weight_errors[2] < wrong_weights, (weight_errors, wrong_weights)
+    assert gradient_errors[2] < min(gradient_errors[0], wrong_gradient), (gradient_errors, wrong_gradient)
 
 
 def test_an_env_with_a_hidden_density_gives_results_close_to_the_ideal_ones(
@@ -153,10 +182,13 @@ def test_an_env_with_a_hidden_density_gives_results_close_to_the_ideal_ones(
     assert model._target.model is None and model._target.key == MISGPOMDP(LQG)._target.key
     assert model.trajectory_buffer.task_of_rows().tolist().count(0) == 40
     ideal = MISGPOMDP(LQG, sources=data, estimator="PD-MIS", seed=0)
-    for learner in (model, ideal):
+    nearby = MISGPOMDP(LQG, sources=data, estimator="PD-MIS", model_estimator="discrete", seed=0,
+                       model_estimator_kwargs={"candidates": [{"A": 1.05, "B": 1.0}]})  # fmt: skip
+    for learner in (model, ideal, nearby):
         learner.set_policy_params(np.array([-0.35]))
-    g_hidden, g_ideal = model.estimate_gradient(), ideal.estimate_gradient()
-    assert abs(g_hidden[0] - g_ideal[0]) < 0.1 * abs(g_ideal[0])  # measured: 3 %
+    g_hidden, g_ideal, g_nearby = model.estimate_gradient(), ideal.estimate_gradient(), nearby.estimate_gradient()
+    # closer to the ideal estimate than the estimate with the exact model of a task 5% away (A = 1.05)
+    assert abs(g_hidden[0] - g_ideal[0]) < abs(g_nearby[0] - g_ideal[0]), (g_hidden, g_ideal, g_nearby)
     model.learn(200)  # and it learns on the hidden-density env
     assert np.isfinite(model.get_policy_params()).all()
 
@@ -179,11 +211,28 @@ def test_sources_of_another_task_without_a_density_are_refused_naming_both_tasks
 
 def test_same_task_sources_are_sample_reuse() -> None:
     sources = collect_dataset("Pendulum-v1", [{"g": 2.0}], [[0.0, -1.0, -0.5]], episodes_per_pair=3, seed=0)
-    model = MISGPOMDP(gym.make("Pendulum-v1", g=2.0), sources=sources, estimator="PD-MIS", n_min=2, seed=0)
+    model = MISGPOMDP(
+        gym.make("Pendulum-v1", g=2.0), sources=sources, estimator="PD-MIS", n_min=2, ess_min=2, learning_rate=0.0, seed=0
+    )
     assert isinstance(model.target_model_estimator, CancellingModelEstimator)
     assert model.trajectory_buffer.task_of_rows().max() == 0  # the sources are the target's own task
-    model.learn(400)
-    assert np.isfinite(model.get_policy_params()).all()
+    model.learn(800)  # two batches of two episodes
+    # One task, no density: the dynamics cancel and the weights of the last update (at the unchanged theta) are the
+    # balance heuristic of the behaviour policies alone, written out here.
+    data = model.dataset()
+    assert data.n_components >= 3
+    sigma = np.sqrt(0.1)  # LinearPolicy's default std, sigma^2 = 0.1
+    mask = np.arange(data.horizon)[None, :] < data.lengths[:, None]
+
+    def log_policy(theta: np.ndarray) -> np.ndarray:
+        residual = data.actions[..., 0] - data.observations @ np.asarray(theta, dtype=np.float64)
+        step = -0.5 * (residual / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)
+        return np.cumsum(np.where(mask, step, 0.0), axis=1)
+
+    sizes = np.bincount(data.component)
+    behaviour = np.stack([log_policy(c.policy_params) + np.log(n) for c, n in zip(data.components, sizes, strict=True)])
+    expected = np.exp(log_policy(model.get_policy_params()) + np.log(len(data)) - logsumexp(behaviour, axis=0))
+    np.testing.assert_allclose(model.last_weights, expected, rtol=1e-9)
 
 
 def test_transfer_on_a_noisy_pendulum_runs_end_to_end() -> None:

@@ -13,28 +13,31 @@ whose per-episode gradients are heavy-tailed (long episodes dominate).
 Detectable relative bias (4 s.e. of the paired difference over the norm of the true gradient, largest coordinate;
 measured with the tests' seeds), default suite / slow suite:
 
-============  =================  =================
-estimator     cart-pole (150 /   minigolf (400 /
-              500 replications)  2500 replications)
-============  =================  =================
-GPOMDP        0.07 / 0.04        0.10 / 0.04
-REINFORCE     0.10 / 0.06        0.12 / 0.05
-PD-MIS        0.11 / 0.06        0.21 / 0.09
-CV            0.10 / 0.06        0.17 / 0.07
-PDCV          0.09 / 0.05        0.16 / 0.07
-CV, PDCV per  0.11 / 0.06        0.17 / 0.07
-component
-MIS           0.24 / 0.13        0.32 / 0.14
-PD-IS         0.15 / 0.09        0.34 / 0.15
-IS            0.37 / 0.21        0.76 / 0.33
-============  =================  =================
+==================  ===================  ====================  ==================
+estimator           cart-pole (150 /     minigolf (400 /       cart-pole, distant
+                    500 replications)    2500 replications)    sources (slow, 300)
+==================  ===================  ====================  ==================
+GPOMDP              0.065 / 0.031        0.094 / 0.033         0.040
+REINFORCE           0.100 / 0.052        0.120 / 0.045         0.072
+PD-MIS              0.107 / 0.063        0.204 / 0.081         0.090
+CV                  0.096 / 0.053        0.163 / 0.062         0.069
+PDCV                0.088 / 0.048        0.158 / 0.060         0.041
+CV per component    0.111 / 0.063        0.172 / 0.067         0.069
+PDCV per component  0.091 / 0.052        0.166 / 0.065         0.041
+MIS                 0.233 / 0.119        0.313 / 0.118         0.235
+PD-IS               0.149 / 0.085        0.333 / 0.136         --
+IS                  0.367 / 0.201        0.754 / 0.368         --
+==================  ===================  ====================  ==================
 
-Each bound is asserted (:data:`DETECTABLE`), and each estimator's check is shown to reject a known-biased variant
-(:data:`BIASED`): in-sample baselines and control variates (fitted on the data they are applied to), source
-components whose recorded behaviour std is 20% or 60% off the one their actions were drawn with (wrong weights),
-and GPOMDP with the score masked to zero after an episode's end -- the bug this file was written for (the
-masked rule removed most of the gradient: on 300 replications of 10 episodes, z = -8 on minigolf and up to 29 on
-cart-pole).
+The required power is asserted (at most 0.25 in the default suite, 0.10 in the slow one, for GPOMDP, REINFORCE,
+PD-MIS, CV and PDCV); the others' stated power too (:data:`DETECTABLE`, the table rounded up). Each estimator's
+check is shown to reject a known-biased variant (largest |z|, default / slow): in-sample baselines (GPOMDP 18 / 32
+on cart-pole, 10 / 29 on minigolf; REINFORCE 13 / 20, 10 / 25) and in-sample control variates (slow only, their
+bias is 10-20% of the gradient: CV 10 / 9.5, PDCV 11 / 11); source components that claim a behaviour std 60% off
+the one their actions were drawn with, i.e. wrong weights (MIS 8.6 / 9.8 and 12 / 36, PD-MIS 22 / 34 and 11 / 34,
+CV 15 / 28 and 5.3 / 13, PDCV 18 / 35 and 7.7 / 19), 20% off on cart-pole and 60% on minigolf for the
+own-component weights (IS 6.3 / 7.3 and 4.9 / 9.1, PD-IS 11 / 18 and 7.5 / 14); and GPOMDP with the score masked
+to zero after an episode's end (31 / 54, 20 / 50) -- the bug this file was first written for.
 """
 
 from typing import Any
@@ -96,11 +99,13 @@ def biased_variants(name: str, slow: bool) -> dict[str, tuple[str, dict[str, Any
 SIZES = {"cartpole": (150, 0), "minigolf": (400, 1)}
 SLOW_SIZES = {"cartpole": (500, 2), "minigolf": (2500, 3), "cartpole-distant": (300, 4)}
 SCENARIOS: dict[str, Scenario] = {"cartpole": CARTPOLE, "minigolf": MINIGOLF, "cartpole-distant": CARTPOLE_DISTANT}
-#: the power each check must have (the table of the module docstring, rounded up): scenario -> label -> bound
-DETECTABLE: dict[str, dict[str, float]] = {
-    "cartpole": {"MIS": 0.25, "PD-IS": 0.16, "IS": 0.40},
-    "minigolf": {"MIS": 0.35, "PD-IS": 0.35, "IS": 0.80},
-    "slow": {"MIS": 0.15, "PD-IS": 0.16, "IS": 0.35},
+#: the stated power of the other checks (the table of the module docstring, rounded up): (scenario, slow) -> bound
+DETECTABLE: dict[tuple[str, bool], dict[str, float]] = {
+    ("cartpole", False): {"MIS": 0.25, "PD-IS": 0.16, "IS": 0.40},
+    ("minigolf", False): {"MIS": 0.35, "PD-IS": 0.35, "IS": 0.80},
+    ("cartpole", True): {"MIS": 0.15, "PD-IS": 0.10, "IS": 0.25},
+    ("minigolf", True): {"MIS": 0.15, "PD-IS": 0.15, "IS": 0.40},
+    ("cartpole-distant", True): {"MIS": 0.25},
 }
 # Own-component weights of the distant cart-pole sources are degenerate (see transfer_problems.CARTPOLE_DISTANT).
 OWN_COMPONENT_IS = ("IS", "PD-IS")
@@ -141,7 +146,7 @@ def verdict(data: Replications, label: str) -> Verdict:
 def required_power(name: str, label: str, slow: bool) -> float:
     if label in REQUIRED:
         return 0.10 if slow else 0.25
-    return DETECTABLE["slow" if slow else name][label]
+    return DETECTABLE[name, slow][label]
 
 
 def _check_unbiased(name: str, label: str, slow: bool) -> None:

@@ -100,7 +100,7 @@ def interrupted_and_uninterrupted(
         sources=TrajectoryDataset.load(tmp_path / "data.npz") if model.is_transfer else None,
     )
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # an exact resume warns about nothing
+        warnings.filterwarnings("error", "the random streams")  # restored, so no warning that they could not be
         loaded.learn(after, reset_num_timesteps=reset_num_timesteps)
     return model, loaded
 

@@ -173,7 +173,18 @@ def test_variance_ordering(better: str, worse: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("better", "worse"), [("CV", "MIS"), ("PD-MIS", "MIS"), ("PDCV", "PD-MIS"), ("MIS", "IS")])
+@pytest.mark.parametrize(("better", "worse"), [("CV", "MIS"), ("PD-MIS", "MIS"), ("PDCV", "PD-MIS")])
 def test_variance_ordering_slow(better: str, worse: str) -> None:
-    # IS's own-component weights are so heavy-tailed here that the s.e. of its variance needs the slow suite's size
     _check_ordering(better, worse, slow=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("better", "worse"), [("MIS", "IS"), ("PD-MIS", "PD-IS")])
+def test_mis_is_closer_to_the_gradient_than_own_component_is(better: str, worse: str) -> None:
+    # IS's own-component weights are so heavy-tailed here that its sample variance has no usable standard error (the
+    # paired variance gap MIS - IS is -4100 +- 3100 over 3200 replications); its mean absolute error has one
+    # (MIS - IS: -6.7 +- 1.1, PD-MIS - PD-IS: -3.8 +- 0.5).
+    estimates, exact = replications("transfer", slow=True).estimates, exact_gradient()
+    gap = np.abs(estimates[better][:, 0] - exact) - np.abs(estimates[worse][:, 0] - exact)
+    mean, se = float(gap.mean()), float(gap.std(ddof=1) / np.sqrt(gap.shape[0]))
+    assert mean + 3.0 * se < 0.0, f"E|{better} - g| - E|{worse} - g| = {mean:.2f} +- {se:.2f} is not clearly negative"

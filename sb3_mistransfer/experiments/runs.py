@@ -130,7 +130,7 @@ def evaluation_return(env: gym.Env, model: MISGPOMDP, episodes: int, seed: np.ra
         done = False
         while not done:
             action = sample(np.asarray(obs, dtype=np.float64).reshape(1, -1), rng)[0]
-            clipped = np.clip(action, low, high).reshape(env.action_space.shape)  # type: ignore[arg-type]
+            clipped = np.clip(action, low, high).reshape(env.action_space.shape)
             obs, reward, terminated, truncated, _ = env.step(clipped)
             total += float(reward)
             done = bool(terminated or truncated)

@@ -141,8 +141,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
         integer ``K`` (further steps while the ESS at the candidate parameters stays at least ``ess_min``) or
         ``"auto"`` (each step a line search on a trust bound of the estimated return, see
         :mod:`sb3_mistransfer.mis_gpomdp.offline`); transfer estimators only
-    :param offline_kwargs: settings of ``offline_steps="auto"``: ``max_steps`` (default 20), ``penalty`` (the
-        bound's penalty coefficient, default 1) and ``max_evaluations`` (candidates per line search, default 10)
+    :param offline_kwargs: settings of ``offline_steps="auto"``: ``max_steps`` (default 10), ``penalty`` (the
+        bound's penalty coefficient, default 0.1) and ``max_evaluations`` (line-search candidates on each side of
+        the current parameters, default 7)
     :param gamma: discount factor; ``None`` takes the env's ``gamma`` attribute (0.99 if it has none)
     :param horizon: episode horizon T; ``None`` takes the env's time limit (``env.spec.max_episode_steps`` or a
         ``TimeLimit`` wrapper); an env without any limit is wrapped in ``TimeLimit(env, DEFAULT_HORIZON)`` (1000 steps)

@@ -52,7 +52,7 @@ OfflineSteps = int | Literal["auto"]
 #: steps per batch at most with ``offline_steps="auto"``
 AUTO_MAX_STEPS = 10
 #: penalty coefficient of the trust bound (``offline_kwargs["penalty"]``)
-DEFAULT_PENALTY = 1.0
+DEFAULT_PENALTY = 0.1
 #: candidates per line search at most (``offline_kwargs["max_evaluations"]``)
 DEFAULT_MAX_EVALUATIONS = 7
 _OFFLINE_KEYS = ("max_steps", "penalty", "max_evaluations")

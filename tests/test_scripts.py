@@ -115,13 +115,20 @@ def test_main_job_runs_the_fair_control_and_names_every_run() -> None:
     assert done.returncode == 0, done.stderr
     result = done.stdout.split("Result after 20 target episodes (one seed):")[1]
     labels = [line.split(":")[0].strip() for line in result.splitlines() if "|theta - K*|" in line]
-    assert labels == ["PDCV", "GPOMDP (batch 10)", "GPOMDP (batch 5)"]
+    assert labels == [
+        "PDCV", "GPOMDP (batch 10)", "GPOMDP (batch 5)", "PDCV, <= 20 offline steps", "PDCV, offline steps auto"
+    ]  # fmt: skip
     assert "GPOMDP (batch 5) takes one gradient step per 5 episodes" in done.stdout
+    assert "several steps per batch on all stored data" in done.stdout
 
 
 def test_main_job_without_the_control_and_with_bad_sizes() -> None:
-    done = _run("-m", "sb3_mistransfer.experiments.lqg_transfer", "--episodes", "10", "--no-progress", "--control-batch", "0")
+    done = _run(
+        "-m", "sb3_mistransfer.experiments.lqg_transfer", "--episodes", "10", "--no-progress", "--control-batch", "0",
+        "--no-offline",
+    )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "GPOMDP (batch 5)" not in done.stdout and "GPOMDP (batch 10)" in done.stdout
+    assert "offline" not in done.stdout
     refused = _run("-m", "sb3_mistransfer.experiments.lqg_transfer", "--episodes", "0")
     assert refused.returncode == 2 and "--episodes must be positive" in refused.stderr

@@ -1,7 +1,8 @@
 """
 Main job: a short PDCV transfer run on the 1-D LQG (the paper's setting, Section 6.1), compared on the same budget
 with GPOMDP as the paper runs it (batches of 10) and with GPOMDP taking as many gradient steps as PDCV (batches of
-``n_min`` = 5, the fair control).
+``n_min`` = 5, the fair control), then PDCV taking several steps per batch on all stored data (``offline_steps``:
+at most 20 while the ESS stays above ``ess_min``, and ``"auto"``, the trust-bound line search).
 
     python -m sb3_mistransfer.experiments.lqg_transfer [--episodes 500] [--seed 0] [--estimators PDCV GPOMDP]
 """
@@ -18,10 +19,15 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefa
     """The docstring as written, and every option's default in its help."""
 
 
-def learners(estimators: list[str], control_batch: int) -> list[tuple[str, str, dict[str, Any]]]:
+#: the offline-step variants of PDCV the main job runs after the paper's learners: (label, offline_steps)
+OFFLINE_VARIANTS = (("PDCV, <= 20 offline steps", 20), ("PDCV, offline steps auto", "auto"))
+
+
+def learners(estimators: list[str], control_batch: int, offline: bool = True) -> list[tuple[str, str, dict[str, Any]]]:
     """
     :param estimators: estimator names, each run with the paper's settings
     :param control_batch: batch of the extra GPOMDP control (0: none)
+    :param offline: add PDCV with several steps per batch (:data:`OFFLINE_VARIANTS`)
     :return: (label, estimator, MISGPOMDP overrides) of every run, in order
     """
     runs: list[tuple[str, str, dict[str, Any]]] = []
@@ -30,6 +36,8 @@ def learners(estimators: list[str], control_batch: int) -> list[tuple[str, str, 
         runs.append((label, name, {}))
     if control_batch > 0:
         runs.append((f"GPOMDP (batch {control_batch})", "GPOMDP", {"batch_episodes": control_batch}))
+    if offline:
+        runs += [(label, "PDCV", {"offline_steps": steps}) for label, steps in OFFLINE_VARIANTS]
     return runs
 
 
@@ -47,6 +55,7 @@ def main(argv: list[str] | None = None) -> None:
         default=int(PAPER_HYPERPARAMETERS["n_min"]),
         help="batch of an extra GPOMDP run with as many gradient steps as the MIS learners (0: none)",
     )
+    parser.add_argument("--no-offline", action="store_true", help="leave out the PDCV runs with offline steps")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.control_batch < 0:
@@ -58,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
     sources = paper_sources(seed=args.seed)
     print(f"Collected sources in {time.perf_counter() - start:.1f} s: {sources}")
     results = []
-    for label, estimator, overrides in learners(args.estimators, args.control_batch):
+    for label, estimator, overrides in learners(args.estimators, args.control_batch, not args.no_offline):
         print(f"\n{label}: learning on {args.episodes} target episodes")
         start = time.perf_counter()
         result = run(estimator, args.seed, args.episodes, sources=sources, progress_bar=not args.no_progress, **overrides)
@@ -75,6 +84,12 @@ def main(argv: list[str] | None = None) -> None:
             f"\nGPOMDP (batch {args.control_batch}) takes one gradient step per {args.control_batch} episodes, as the "
             "MIS learners do once their ESS is met: comparing with it separates the effect of the source data from "
             "that of taking more steps. One seed is one draw; docs/results.md compares 40 seeds (lqr-transfer)."
+        )
+    if not args.no_offline:
+        print(
+            "The offline-step runs take several steps per batch on all stored data (sources and past batches), at the "
+            "same step size and on the same episodes budget; docs/results.md compares them at every step size over "
+            "40 seeds (lqr-offline-steps)."
         )
 
 

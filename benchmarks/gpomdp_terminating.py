@@ -24,7 +24,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 import envs  # noqa: F401
 from sb3_mistransfer import MISGPOMDP
-from sb3_mistransfer.common.linear_gaussian import linear_gaussian_family
+from sb3_mistransfer.common.distributions import linear_density
 
 MINIGOLF_FEATURES = {"features": "polynomial", "degree": 3, "scale": 20.0, "bias": True}
 #: env -> (learner settings of the paper's Table 1, n_min, horizon)
@@ -61,7 +61,7 @@ def evaluate(env_id: str, theta: np.ndarray, policy_kwargs: dict[str, Any], n: i
     u = env.unwrapped
     rng = np.random.default_rng(seed)
     u.np_random = rng  # type: ignore[misc]
-    family = linear_gaussian_family(policy_kwargs, int(env.observation_space.shape[0]), 1)  # type: ignore[index]
+    family = linear_density(policy_kwargs, int(env.observation_space.shape[0]), 1)  # type: ignore[index]
     state = np.stack([u._initial_state() for _ in range(n)])  # type: ignore[attr-defined]
     alive = np.ones(n, dtype=bool)
     total = np.zeros(n)

@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
+from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
 from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, Eviction, RewardFn, TrajectoryStorage, validate_cap
@@ -281,12 +281,12 @@ class TrajectoryBuffer(TrajectoryStorage):
         """``(N, T)`` ``log sum_j n_j q_j`` of every prefix (unnormalised balance-heuristic denominator; read-only)."""
         return self._require_mixture().log_mixture()
 
-    def log_target(self, family: LinearGaussianFamily, params: np.ndarray) -> np.ndarray:
+    def log_target(self, family: PolicyDensity, params: np.ndarray) -> np.ndarray:
         """``(N, T)`` prefix log-density under the target policy ``params`` and the target model."""
         prefix = self.policy_cache.prefix(family, params)
         return prefix + self._require_mixture().target_model_prefix()
 
-    def log_mis_weights(self, family: LinearGaussianFamily, params: np.ndarray) -> np.ndarray:
+    def log_mis_weights(self, family: PolicyDensity, params: np.ndarray) -> np.ndarray:
         """``(N, T)`` balance-heuristic log-weights of every prefix (the last column is the trajectory weight)."""
         if len(self) == 0:
             return np.zeros((0, self.horizon))
@@ -310,13 +310,13 @@ class TrajectoryBuffer(TrajectoryStorage):
             return log_target - mixture.log_own()[:, :, None]
         return log_balance_weights(log_target, self.log_mixture()[:, :, None], len(self))
 
-    def log_is_weights(self, family: LinearGaussianFamily, params: np.ndarray) -> np.ndarray:
+    def log_is_weights(self, family: PolicyDensity, params: np.ndarray) -> np.ndarray:
         """``(N, T)`` own-component log-weights ``L_theta - L_{j(i)}`` of every prefix."""
         if len(self) == 0:
             return np.zeros((0, self.horizon))
         return self.log_target(family, params) - self._require_mixture().log_own()
 
-    def cumulative_scores(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
+    def cumulative_scores(self, family: PolicyDensity, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
         """``(n, T, d)`` prefix sums of the score at ``params`` (frozen after each episode's end) of ``rows``."""
         return self.policy_cache.scores(family, params, rows)
 

@@ -23,13 +23,13 @@ import gymnasium as gym
 import numpy as np
 
 from envs.vec_env import FirstEpisodes, batching_problem
-from sb3_mistransfer.common.files import atomic_write
-from sb3_mistransfer.common.linear_gaussian import (
-    LinearGaussianFamily,
+from sb3_mistransfer.common.distributions import (
+    PolicyDensity,
     declared_policy_features,
     density_family,
     with_declared_features,
 )
+from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.tasks import env_identity
 
 FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
@@ -222,10 +222,10 @@ class TrajectoryDataset:
             if not isinstance(comp, Component):
                 raise TypeError(f"components[{j}] must be a Component, got {type(comp).__name__}")
             family = density_family(comp.policy, comp.policy_kwargs, obs_dim, action_dim)
-            if comp.policy_params.shape[0] != family.n_mean_params:
+            if comp.policy_params.shape[0] != family.n_params:
                 raise ValueError(
                     f"component {j} ({comp.env_id} {comp.task}): behaviour parameters have {comp.policy_params.shape[0]} "
-                    f"entries but policy {comp.policy} with {comp.policy_kwargs} has {family.n_mean_params}"
+                    f"entries but policy {comp.policy} with {comp.policy_kwargs} has {family.n_params}"
                 )
 
     # -- views --------------------------------------------------------------------------------------------------
@@ -597,10 +597,10 @@ def collect_dataset(
             obs_dim, action_dim = int(math.prod(obs_space.shape)), int(math.prod(action_space.shape))
             kwargs = with_declared_features(policy, policy_kwargs, declared_policy_features(env))
             family = density_family(policy, kwargs, obs_dim, action_dim)
-            if params.shape[1] != family.n_mean_params:
+            if params.shape[1] != family.n_params:
                 raise ValueError(
                     f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(kwargs or {})} on "
-                    f"{env_id} has {family.n_mean_params} parameters"
+                    f"{env_id} has {family.n_params} parameters"
                 )
             # The task identity the learner compares with its target's (env.spec kwargs, then a `task` attribute).
             recorded_task = env_identity(env)[1]
@@ -617,7 +617,7 @@ def collect_dataset(
                     env_id=env_id,
                     task=recorded_task,
                     policy=policy,
-                    policy_kwargs=family.density_kwargs(),
+                    policy_kwargs=family.kwargs(),
                     policy_params=theta,
                     origin="source",
                     info={"max_episode_steps": horizon},
@@ -635,7 +635,7 @@ class _BatchedTask:
     index: int
     make_kwargs: dict[str, Any]
     horizon: int
-    family: LinearGaussianFamily
+    family: PolicyDensity
     env_seed: np.random.SeedSequence
     policy_seed: np.random.SeedSequence
 
@@ -656,7 +656,7 @@ def _collect_batched(
     thetas = np.repeat(params, episodes_per_pair, axis=0)
     horizon = max(t.horizon for t in tasks)
     total = simulation.n
-    block = _EpisodeBlock.empty(total, horizon, family.feature_map.obs_dim, family.action_dim)
+    block = _EpisodeBlock.empty(total, horizon, family.obs_dim, family.action_dim)
     action_shape: tuple[int, ...] = tuple(simulation.action_space.shape or ())
     obs = simulation.reset()
     actions = np.zeros((total, family.action_dim))
@@ -685,7 +685,7 @@ def _collect_batched(
 def _collect_sequential(
     env: gym.Env,
     horizon: int,
-    family: LinearGaussianFamily,
+    family: PolicyDensity,
     params: np.ndarray,
     episodes_per_pair: int,
     env_seed: np.random.SeedSequence,
@@ -693,7 +693,7 @@ def _collect_sequential(
 ) -> _EpisodeBlock:
     """Episodes one at a time in ``env`` (for envs without a batched version)."""
     n_policies = params.shape[0]
-    block = _EpisodeBlock.empty(n_policies * episodes_per_pair, horizon, family.feature_map.obs_dim, family.action_dim)
+    block = _EpisodeBlock.empty(n_policies * episodes_per_pair, horizon, family.obs_dim, family.action_dim)
     for p, (env_child, policy_child) in enumerate(zip(env_seed.spawn(n_policies), policy_seed.spawn(n_policies), strict=True)):
         reset_seed = int(env_child.generate_state(1)[0])
         rng = np.random.default_rng(policy_child)
@@ -705,7 +705,7 @@ def _collect_sequential(
 
 def _run_episode(
     env: gym.Env,
-    family: LinearGaussianFamily,
+    family: PolicyDensity,
     theta: np.ndarray,
     rng: np.random.Generator,
     seed: int | None,

@@ -21,7 +21,7 @@ from scipy.special import logsumexp
 
 from sb3_mistransfer import estimators as est
 from sb3_mistransfer.buffer import TrajectoryBuffer
-from sb3_mistransfer.common.linear_gaussian import PAPER_LOG_STD, density_family, linear_gaussian_family
+from sb3_mistransfer.common.distributions import PAPER_LOG_STD, density_family, linear_density
 from sb3_mistransfer.dataset import Component, TrajectoryDataset, task_key
 
 ENV_ID = "hand/Gaussian1D-v0"
@@ -138,7 +138,7 @@ def add(buffer: TrajectoryBuffer, world: World, meta: Component, arrays: dict[st
 
 
 def current_family(learn_log_std: bool = False) -> Any:
-    return linear_gaussian_family(None, 1, 1, learn_log_std=learn_log_std)
+    return linear_density({}, 1, 1, learn_log_std=learn_log_std)
 
 
 def brute_force(world: World, theta: np.ndarray, cv_groups: str, family: Any = None) -> dict[str, np.ndarray]:
@@ -172,7 +172,7 @@ def brute_force(world: World, theta: np.ndarray, cv_groups: str, family: Any = N
     log_target = prefix(lambda x, u, y: family.log_prob(theta, x, u) + world.target_model.log_prob(x, u, y))
     log_mixture = logsumexp(log_q_array + np.log(sizes), axis=-1)
     own = log_q_array[np.arange(n), :, comp]
-    scores = np.zeros((n, HORIZON, family.n_params))
+    scores = np.zeros((n, HORIZON, family.n_gradient))
     scores[mask] = family.score(theta, s[mask], a[mask])
 
     target_key_ = task_key(ENV_ID, TARGET_TASK)
@@ -302,7 +302,7 @@ def test_policy_cache_follows_theta_and_family() -> None:
     learned = current_family(learn_log_std=True)
     assert buffer.cumulative_scores(learned, THETA).shape == (len(buffer), HORIZON, 2)
     check_against_brute_force(buffer, world, THETA, learned)
-    other_std = linear_gaussian_family({"log_std_init": -0.5}, 1, 1)
+    other_std = linear_density({"log_std_init": -0.5}, 1, 1)
     check_against_brute_force(buffer, world, THETA, other_std)
     for meta, arrays in items[3:5]:  # new rows after the cache was filled
         add(buffer, world, meta, arrays)
@@ -553,7 +553,7 @@ def test_buffer_reproduces_the_reference_vectors() -> None:
         buffer.add_component(
             meta, s[rows], a[rows], r[rows], s2[rows], np.full(n_j, horizon), np.zeros(n_j, bool), np.ones(n_j, bool)
         )
-    family = linear_gaussian_family({"log_std_init": log_std}, 1, 1)
+    family = linear_density({"log_std_init": log_std}, 1, 1)
     theta = np.array([raw["theta"]])
     w = est.weights_from_log(buffer.log_mis_weights(family, theta))
     w_is = est.weights_from_log(buffer.log_is_weights(family, theta))

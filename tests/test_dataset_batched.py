@@ -14,7 +14,7 @@ import envs  # noqa: F401  (registers the ids)
 from envs.vec_env import copy_seeds
 from sb3_mistransfer import collect_dataset
 from sb3_mistransfer import dataset as dataset_module
-from sb3_mistransfer.common.linear_gaussian import PAPER_LOG_STD
+from sb3_mistransfer.common.distributions import PAPER_LOG_STD
 
 LQG = "mistransfer/LQG1D-v0"
 CARTPOLE = "mistransfer/ContinuousCartPole-v0"

@@ -12,7 +12,7 @@ import envs  # noqa: F401  (registers the ids)
 from envs import vec_env
 from envs.vec_env import MisTransferVecEnv
 from sb3_mistransfer import TrajectoryDataset, collect_dataset
-from sb3_mistransfer.common.linear_gaussian import density_family
+from sb3_mistransfer.common.distributions import density_family
 
 LQG, LQR = "mistransfer/LQG1D-v0", "mistransfer/LQR-v0"
 CARTPOLE, MINIGOLF = "mistransfer/ContinuousCartPole-v0", "mistransfer/Minigolf-v0"

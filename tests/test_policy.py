@@ -10,12 +10,12 @@ import torch as th
 from gymnasium import spaces
 from scipy.stats import norm
 
-from sb3_mistransfer.common.linear_gaussian import (
+from sb3_mistransfer.common.distributions import (
     PAPER_LOG_STD,
     FeatureMap,
-    LinearGaussianFamily,
+    GaussianDensity,
     density_family,
-    linear_gaussian_family,
+    linear_density,
 )
 from sb3_mistransfer.mis_gpomdp.policies import LinearPolicy
 
@@ -115,7 +115,7 @@ def test_policy_save_load_round_trip(tmp_path: Path, name: str, learn_log_std: b
 def test_set_gradient_gives_an_ascent_step_with_sgd(learn_log_std: bool) -> None:
     policy = make_policy(learn_log_std=learn_log_std, theta_init=[0.1, 0.2, 0.3, 0.4])
     theta0, log_std0 = policy.get_params(), policy.get_log_std()
-    n = policy.density_family().n_params
+    n = policy.density_family().n_gradient
     assert n == 4 + (2 if learn_log_std else 0)
     gradient = np.arange(1.0, n + 1.0)
     policy.optimizer.zero_grad()
@@ -139,7 +139,7 @@ def test_density_family_log_prob_and_score(name: str, learn_log_std: bool) -> No
     policy = make_policy(learn_log_std=learn_log_std, log_std_init=[-0.5, -1.2], **CONFIGS[name])
     family = policy.density_family()
     rng = np.random.default_rng(1)
-    n_features = family.feature_map.n_features
+    n_features = family.output_map.feature_map.n_features
     theta = rng.uniform(-0.5, 0.5, size=2 * n_features)
     obs = rng.uniform(-3.0, 3.0, size=(5, 2))
     actions = rng.normal(size=(5, 2))
@@ -149,7 +149,7 @@ def test_density_family_log_prob_and_score(name: str, learn_log_std: bool) -> No
     np.testing.assert_allclose(family.log_prob(theta, obs, actions), expected, rtol=1e-12)
 
     score = family.score(theta, obs, actions)
-    assert score.shape == (5, family.n_params)
+    assert score.shape == (5, family.n_gradient)
     h = 1e-6
     for k in range(theta.shape[0]):
         step = np.zeros_like(theta)
@@ -162,16 +162,16 @@ def test_density_family_log_prob_and_score(name: str, learn_log_std: bool) -> No
             step[k] = h
 
             def at(log_std: np.ndarray) -> np.ndarray:
-                return LinearGaussianFamily(family.feature_map, 2, log_std).log_prob(theta, obs, actions)
+                return GaussianDensity(family.output_map, log_std).log_prob(theta, obs, actions)
 
             fd = (at(family.log_std + step) - at(family.log_std - step)) / (2 * h)
             np.testing.assert_allclose(score[:, theta.shape[0] + k], fd, rtol=1e-6, atol=1e-6)
 
 
 def test_family_sampling_and_kwargs_round_trip() -> None:
-    family = linear_gaussian_family({"features": "polynomial", "degree": 2, "scale": 3.0, "log_std_init": -1.0}, 1, 1)
-    assert family.n_mean_params == 2
-    rebuilt = density_family("LinearPolicy", family.density_kwargs(), 1, 1)
+    family = linear_density({"features": "polynomial", "degree": 2, "scale": 3.0, "log_std_init": -1.0}, 1, 1)
+    assert family.n_params == 2
+    rebuilt = density_family("LinearPolicy", family.kwargs(), 1, 1)
     obs, actions = np.array([[0.5], [-2.0]]), np.array([[0.1], [1.0]])
     theta = np.array([0.3, -0.2])
     np.testing.assert_array_equal(rebuilt.log_prob(theta, obs, actions), family.log_prob(theta, obs, actions))
@@ -203,16 +203,16 @@ def test_policy_validation() -> None:
         LinearPolicy(OBS_SPACE, ACTION_SPACE, constant(0.1), use_sde=True)
     with pytest.raises(ValueError, match="Box"):
         LinearPolicy(spaces.Discrete(3), ACTION_SPACE, constant(0.1))
-    with pytest.raises(ValueError, match="Box"):
-        LinearPolicy(OBS_SPACE, spaces.Discrete(3), constant(0.1))
+    with pytest.raises(ValueError, match="Box or a Discrete"):
+        LinearPolicy(OBS_SPACE, spaces.MultiBinary(3), constant(0.1))
     policy = make_policy()
     with pytest.raises(ValueError, match="4 finite policy parameters"):
         policy.set_params([1.0, 2.0])
     with pytest.raises(ValueError, match="finite"):
         policy.set_params([1.0, 2.0, np.nan, 0.0])
-    with pytest.raises(ValueError, match="mean parameters"):
+    with pytest.raises(ValueError, match="has 4 parameters"):
         policy.density_family().log_prob(np.zeros(3), np.zeros((1, 2)), np.zeros((1, 2)))
     with pytest.raises(ValueError, match="unknown LinearPolicy policy_kwargs"):
-        linear_gaussian_family({"hidden": 3}, 1, 1)
+        linear_density({"hidden": 3}, 1, 1)
     with pytest.raises(ValueError, match="no known density"):
-        density_family("MlpPolicy", None, 1, 1)
+        density_family("NoSuchPolicy", None, 1, 1)

@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
+from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.common.trajectory_storage import (
     Eviction,
     PreparedComponent,
@@ -94,9 +94,7 @@ def prefix_log_density(log_prob: LogProb, obs: np.ndarray, act: np.ndarray, nxt:
     return np.cumsum(per_step, axis=1)
 
 
-def policy_prefix(
-    family: LinearGaussianFamily, params: np.ndarray, obs: np.ndarray, act: np.ndarray, mask: np.ndarray
-) -> np.ndarray:
+def policy_prefix(family: PolicyDensity, params: np.ndarray, obs: np.ndarray, act: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``(n, T)`` prefix sums of the policy log-density at ``params`` over valid steps."""
     per_step = np.zeros(mask.shape)
     per_step[mask] = family.log_prob(params, obs[mask], act[mask])

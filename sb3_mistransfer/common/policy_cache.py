@@ -4,12 +4,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
+from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.common.mixture_cache import policy_prefix
 from sb3_mistransfer.common.trajectory_storage import TrajectoryStorage
 
 #: ``(family, params, rows) -> (n, T, ...)`` array of the stored rows ``rows``
-RowQuantity = Callable[[LinearGaussianFamily, np.ndarray, slice], np.ndarray]
+RowQuantity = Callable[[PolicyDensity, np.ndarray, slice], np.ndarray]
 
 
 class _RowCache:
@@ -30,7 +30,7 @@ class _RowCache:
     def nbytes(self) -> int:
         return 0 if self.values is None else int(self.values.nbytes)
 
-    def get(self, key: str, family: LinearGaussianFamily, params: np.ndarray, start: int, stop: int) -> np.ndarray:
+    def get(self, key: str, family: PolicyDensity, params: np.ndarray, start: int, stop: int) -> np.ndarray:
         if key != self.key or start != self.start or stop < self.stop or self.values is None:
             self.key, self.start, self.stop, self.values = key, start, start, None
         if stop > self.stop or self.values is None:
@@ -88,32 +88,25 @@ class CurrentPolicyCache:
         self._scores.evict(keep)
 
     @staticmethod
-    def _signature(family: LinearGaussianFamily, params: np.ndarray) -> str:
+    def _signature(family: PolicyDensity, params: np.ndarray) -> str:
         # Everything the prefix and the scores depend on, incl. whether the scores carry log-std terms.
-        return repr(
-            (
-                np.asarray(params, dtype=np.float64).tobytes(),
-                family.log_std.tobytes(),
-                family.feature_map.config(),
-                family.learn_log_std,
-            )
-        )
+        return repr((np.asarray(params, dtype=np.float64).tobytes(), family.key, family.n_gradient))
 
-    def _compute_prefix(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice) -> np.ndarray:
+    def _compute_prefix(self, family: PolicyDensity, params: np.ndarray, rows: slice) -> np.ndarray:
         storage = self.storage
         return policy_prefix(family, params, storage.observations[rows], storage.actions[rows], storage.mask[rows])
 
-    def _compute_scores(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice) -> np.ndarray:
+    def _compute_scores(self, family: PolicyDensity, params: np.ndarray, rows: slice) -> np.ndarray:
         storage = self.storage
         obs, act, mask = storage.observations[rows], storage.actions[rows], storage.mask[rows]
-        scores = np.zeros((*mask.shape, family.n_params))
+        scores = np.zeros((*mask.shape, family.n_gradient))
         scores[mask] = family.score(params, obs[mask], act[mask])
         return np.cumsum(scores, axis=1)
 
     def _range(self, rows: slice | None) -> tuple[int, int]:
         return (0, self.storage.n) if rows is None else (rows.start or 0, rows.stop)
 
-    def prefix(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
+    def prefix(self, family: PolicyDensity, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
         """
         :param family: density family of the current policy
         :param params: its flat mean parameters
@@ -122,7 +115,7 @@ class CurrentPolicyCache:
         """
         return self._prefix.get(self._signature(family, params), family, params, *self._range(rows))
 
-    def scores(self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
+    def scores(self, family: PolicyDensity, params: np.ndarray, rows: slice | None = None) -> np.ndarray:
         """
         :param family: density family of the current policy
         :param params: its flat mean parameters
@@ -131,8 +124,6 @@ class CurrentPolicyCache:
         """
         return self._scores.get(self._signature(family, params), family, params, *self._range(rows))
 
-    def evaluate(
-        self, family: LinearGaussianFamily, params: np.ndarray, rows: slice | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, family: PolicyDensity, params: np.ndarray, rows: slice | None = None) -> tuple[np.ndarray, np.ndarray]:
         """:return: :meth:`prefix` and :meth:`scores` of ``rows`` at ``params``."""
         return self.prefix(family, params, rows), self.scores(family, params, rows)

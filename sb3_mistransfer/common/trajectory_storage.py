@@ -17,8 +17,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning, residual_test
-from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily, density_family
+from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning
+from sb3_mistransfer.common.distributions import PolicyDensity, density_family
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -33,7 +33,7 @@ class StoredComponent:
     """One component in storage: its metadata, density family, task and rows (``group``: control-variate group)."""
 
     meta: Component
-    family: LinearGaussianFamily
+    family: PolicyDensity
     task_index: int
     rows: slice
     group: int = -1
@@ -49,8 +49,7 @@ class StoredComponent:
     @cached_property
     def family_key(self) -> str:
         """Identity of the density family (features, std, action dimension): components sharing it are vectorised."""
-        family = self.family
-        return repr((family.feature_map.config(), family.log_std.tobytes(), family.action_dim))
+        return self.family.key
 
 
 @dataclass
@@ -58,7 +57,7 @@ class PreparedComponent:
     """A validated component fitted to the storage horizon, not yet stored (see :meth:`TrajectoryStorage.prepare`)."""
 
     meta: Component
-    family: LinearGaussianFamily
+    family: PolicyDensity
     task_index: int
     new_task_key: str | None
     observations: np.ndarray
@@ -348,7 +347,7 @@ class TrajectoryStorage:
         Validate one component and fit it to the horizon without storing anything.
 
         :param behaviour_check: test whether the recorded behaviour policy explains the actions
-            (:func:`~sb3_mistransfer.common.behaviour_check.residual_test`): "warn" issues a
+            (:meth:`~sb3_mistransfer.common.distributions.PolicyDensity.behaviour_test`): "warn" issues a
             :class:`~sb3_mistransfer.common.behaviour_check.BehaviourPolicyMismatchWarning`, "error" raises a
             ``ValueError``, "off" skips the test (batches the learner sampled itself)
         :param name: how messages name the component (default: its env id and task)
@@ -359,10 +358,10 @@ class TrajectoryStorage:
         if n_new == 0:
             raise ValueError("a component needs at least one trajectory")
         family = density_family(meta.policy, meta.policy_kwargs, self.obs_dim, self.action_dim)
-        if meta.policy_params.shape[0] != family.n_mean_params:
+        if meta.policy_params.shape[0] != family.n_params:
             raise ValueError(
                 f"{name}: behaviour parameters have {meta.policy_params.shape[0]} entries, "
-                f"policy {meta.policy} {meta.policy_kwargs} expects {family.n_mean_params}"
+                f"policy {meta.policy} {meta.policy_kwargs} expects {family.n_params}"
             )
         recorded_lengths = np.asarray(lengths, dtype=np.int64)
         cut = recorded_lengths > self.horizon
@@ -405,7 +404,7 @@ class TrajectoryStorage:
     ) -> None:
         """
         Warn (``mode="warn"``) or raise (``"error"``) when the recorded behaviour policy of a component does not
-        explain its actions (:func:`~sb3_mistransfer.common.behaviour_check.residual_test`).
+        explain its actions (:meth:`~sb3_mistransfer.common.distributions.PolicyDensity.behaviour_test`).
 
         :param meta: the component's metadata
         :param obs: ``(n, T, ...)`` observations (flattened to the storage's ``obs_dim``)
@@ -421,11 +420,11 @@ class TrajectoryStorage:
         obs = np.asarray(obs, dtype=np.float64).reshape(n, -1, self.obs_dim)
         act = np.asarray(act, dtype=np.float64).reshape(n, -1, self.action_dim)
         mask = np.asarray(mask, dtype=bool)
-        if meta.policy_params.shape[0] != family.n_mean_params or not (
+        if meta.policy_params.shape[0] != family.n_params or not (
             np.all(np.isfinite(obs[mask])) and np.all(np.isfinite(act[mask]))
         ):
             return  # prepare() refuses such a component with the precise reason
-        outcome = residual_test(family, meta.policy_params, obs, act, mask)
+        outcome = family.behaviour_test(meta.policy_params, obs, act, mask)
         if outcome is None or not outcome.rejected:
             return
         message = (

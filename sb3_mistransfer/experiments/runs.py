@@ -22,7 +22,7 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import __version__
-from sb3_mistransfer.common.linear_gaussian import PAPER_LOG_STD
+from sb3_mistransfer.common.distributions import PAPER_LOG_STD
 from sb3_mistransfer.dataset import TrajectoryDataset
 from sb3_mistransfer.experiments.recording import IterationRecorder, PolicyMetrics
 from sb3_mistransfer.experiments.results import format_run_csv

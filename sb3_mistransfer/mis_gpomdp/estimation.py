@@ -13,7 +13,7 @@ from functools import cached_property
 import numpy as np
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
-from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
+from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.estimators import (
     PER_DECISION_ESTIMATORS,
     TRANSFER_ESTIMATORS,
@@ -83,7 +83,7 @@ class EstimationData:
         settings: EstimatorSettings,
         buffer: TrajectoryBuffer,
         weights: np.ndarray,
-        family: LinearGaussianFamily,
+        family: PolicyDensity,
         theta: np.ndarray,
     ) -> None:
         self.settings, self.buffer, self.weights = settings, buffer, weights
@@ -184,7 +184,7 @@ def estimation_rows(settings: EstimatorSettings, buffer: TrajectoryBuffer) -> sl
 
 
 def importance_weights(
-    settings: EstimatorSettings, buffer: TrajectoryBuffer, family: LinearGaussianFamily, theta: np.ndarray
+    settings: EstimatorSettings, buffer: TrajectoryBuffer, family: PolicyDensity, theta: np.ndarray
 ) -> np.ndarray:
     """
     :return: per-decision weights ``(n, T)`` of the estimator's rows at ``theta`` (the last column is the
@@ -224,7 +224,7 @@ def estimate_gradient(
     settings: EstimatorSettings,
     buffer: TrajectoryBuffer,
     weights: np.ndarray,
-    family: LinearGaussianFamily,
+    family: PolicyDensity,
     theta: np.ndarray,
 ) -> np.ndarray:
     """
@@ -238,7 +238,7 @@ def estimate_return(
     settings: EstimatorSettings,
     buffer: TrajectoryBuffer,
     weights: np.ndarray,
-    family: LinearGaussianFamily,
+    family: PolicyDensity,
     theta: np.ndarray,
 ) -> ReturnEstimate:
     """

@@ -22,8 +22,8 @@ from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
+from sb3_mistransfer.common.distributions import declared_policy_features, with_declared_features
 from sb3_mistransfer.common.lean_vec_env import wrap_env
-from sb3_mistransfer.common.linear_gaussian import declared_policy_features, with_declared_features
 from sb3_mistransfer.common.seeding import (
     RunSeeds,
     env_stream_states,
@@ -51,7 +51,7 @@ from sb3_mistransfer.mis_gpomdp.estimation import (
 )
 from sb3_mistransfer.mis_gpomdp.log_schedule import LogInterval, LogSchedule
 from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, OfflineSettings, OfflineSteps, OfflineTrace, offline_settings
-from sb3_mistransfer.mis_gpomdp.policies import LinearPolicy
+from sb3_mistransfer.mis_gpomdp.policies import DensityPolicy, LinearPolicy, MlpPolicy
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
 from sb3_mistransfer.mis_gpomdp.target import (
     TargetTask,
@@ -158,8 +158,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
     :param _init_setup_model: whether to build the model at construction
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"LinearPolicy": LinearPolicy}
-    policy: LinearPolicy  # type: ignore[assignment]
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"LinearPolicy": LinearPolicy, "MlpPolicy": MlpPolicy}
+    policy: DensityPolicy  # type: ignore[assignment]
     #: trajectories the model held when it was last saved (the zip records it; 0 before any save)
     _saved_dataset_size: int = 0
     #: random streams saved in the zip that ``load`` has not put back yet (the sub-envs' wait for the next ``learn``)
@@ -167,7 +167,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     def __init__(
         self,
-        policy: str | type[LinearPolicy] | GymEnv = "LinearPolicy",
+        policy: str | type[DensityPolicy] | GymEnv = "LinearPolicy",
         env: GymEnv | str | None = None,
         sources: TrajectoryDataset | str | os.PathLike[str] | None = None,
         estimator: str = "PDCV",
@@ -227,7 +227,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             seed=seed,
             device=device,
             _init_setup_model=False,
-            supported_action_spaces=(spaces.Box,),
+            supported_action_spaces=(spaces.Box, spaces.Discrete),
         )
         self.sources = sources
         self.estimator = normalize_estimator(estimator)
@@ -545,7 +545,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         return TrajectoryBuffer(
             horizon=target.horizon,
             obs_dim=int(np.prod(self.observation_space.shape)),  # type: ignore[arg-type]
-            action_dim=int(np.prod(self.action_space.shape)),  # type: ignore[arg-type]
+            action_dim=self.policy.action_dim,
             gamma=gamma,
             target_key=target.key,
             target_model=estimator,
@@ -731,9 +731,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         # env step, the callback and a few array writes (all n_envs sub-envs at once).
         sample_actions = self.policy.density_family().sampler(self.policy.get_params())
         action_rng = self._action_rng
-        low = np.asarray(self.action_space.low, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
-        high = np.asarray(self.action_space.high, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
-        step_shape = (n_envs, *self.action_space.shape)  # type: ignore[misc]
+        env_actions = self._env_actions(n_envs)
         buffer = self.trajectory_buffer
         recorder = EpisodeRecorder(episode_quotas(n_episodes, n_envs), buffer.horizon, buffer.obs_dim, buffer.action_dim)
         callback.on_rollout_start()
@@ -747,9 +745,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         dones: Any = self._last_episode_starts
         while not recorder.complete:
             actions = sample_actions(obs, action_rng)
-            # The env sees the clipped action; the buffer keeps the sampled one (its density is over it).
-            clipped_actions = np.minimum(np.maximum(actions, low), high)
-            new_obs, rewards, dones, infos = env.step(clipped_actions.reshape(step_shape))
+            # The env sees the clipped action (a Discrete one its index); the buffer keeps the sampled one.
+            new_obs, rewards, dones, infos = env.step(env_actions(actions))
             self.num_timesteps += n_envs
             if calls_back:
                 callback.update_locals(locals())
@@ -767,6 +764,16 @@ class MISGPOMDP(OnPolicyAlgorithm):
         callback.on_rollout_end()
         return True
 
+    def _env_actions(self, n_envs: int) -> Callable[[np.ndarray], np.ndarray]:
+        """:return: ``sampled actions (n_envs, action_dim) -> what the VecEnv steps with``, resolved once per batch"""
+        space = self.action_space
+        if isinstance(space, spaces.Discrete):
+            return lambda actions: actions.reshape(n_envs).astype(np.int64)
+        low = np.asarray(space.low, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+        high = np.asarray(space.high, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+        step_shape = (n_envs, *space.shape)  # type: ignore[misc]
+        return lambda actions: np.minimum(np.maximum(actions, low), high).reshape(step_shape)
+
     def _end_rollout_state(self, last_obs: Any, dones: Any) -> None:
         """Keep where the sub-envs stand after a batch (or a stopped one) for the next call."""
         self._last_obs = last_obs
@@ -780,8 +787,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         meta = Component(
             env_id=self._target.env_id,
             task=self._target.task,
-            policy=type(self.policy).__name__,
-            policy_kwargs=self.policy.density_family().density_kwargs(),
+            policy=self.policy.density_family().policy_name,
+            policy_kwargs=self.policy.density_family().kwargs(),
             policy_params=self.policy.get_params(),
             origin="target",
             info={"iteration": int(self._n_updates), "max_episode_steps": buffer.horizon},

@@ -37,7 +37,7 @@ from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS
 from sb3_mistransfer.estimators.control_variates import drop_dependent_column
-from sb3_mistransfer.estimators.divergence import gaussian_log_renyi2, mixture_log_renyi2
+from sb3_mistransfer.estimators.divergence import mixture_log_renyi2
 from sb3_mistransfer.mis_gpomdp.estimation import (
     estimate_gradient,
     importance_weights,
@@ -178,13 +178,14 @@ class TrustBound:
         # weights near it (the spread of every stored return counts the worst source policies)
         latest = buffer.rows_of(buffer.last_target_component())
         self.return_spread = float(np.std(self.discounted[latest].sum(axis=1)))
-        # Each stored step under its own behaviour policy: its mean and log-std, computed once per batch.
-        self.behaviour_means = np.zeros((self.n, buffer.horizon, 1, buffer.action_dim))
-        self.behaviour_log_std = np.zeros((self.n, 1, 1, buffer.action_dim))
+        # Each stored step under its own behaviour policy (a Gaussian's mean and log-std, a categorical's
+        # log-probabilities), computed once per batch.
+        family = model.policy.density_family()
+        width = family.distributions(model.policy.get_params(), buffer.observations[:1, :1]).shape[-1]
+        self.behaviour_distributions = np.zeros((self.n, buffer.horizon, 1, width))
         for comp in buffer.components:
             rows = comp.rows
-            self.behaviour_means[rows, :, 0] = comp.family.mean(comp.params, buffer.observations[rows])
-            self.behaviour_log_std[rows] = comp.family.log_std
+            self.behaviour_distributions[rows, :, 0] = comp.family.distributions(comp.params, buffer.observations[rows])
         self.mask = buffer.mask
         self.component = buffer.component
         self.alpha = buffer.component_sizes / self.n
@@ -226,13 +227,12 @@ class TrustBound:
         beta = np.divide(np.sum(z * y, axis=0), scale, out=np.zeros_like(scale), where=usable)
         return (y - beta[None] * z).sum(axis=1).mean(axis=0)
 
-    def log_divergences(self, means: np.ndarray) -> np.ndarray:
+    def log_divergences(self, distributions: np.ndarray) -> np.ndarray:
         """
-        :param means: ``(N, T, m, a)`` the candidates' means on the stored states
+        :param distributions: ``(N, T, m, k)`` the candidates' action distributions on the stored states
         :return: ``(m,)`` ``log d_2`` bounds from each candidate to the behaviour mixture
         """
-        family = self.model.policy.density_family()
-        per_step = gaussian_log_renyi2(means, family.log_std, self.behaviour_means, self.behaviour_log_std)
+        per_step = self.model.policy.density_family().log_renyi2(distributions, self.behaviour_distributions)
         per_trajectory = np.sum(np.where(self.mask[:, :, None], per_step, 0.0), axis=1)  # (N, m)
         return np.asarray(mixture_log_renyi2(per_trajectory, self.component, self.alpha))
 
@@ -242,13 +242,14 @@ class TrustBound:
         :return: the bound at each (``-inf`` where the weights overflow) and the ``(n, T, m)`` weights
         """
         family = self.model.policy.density_family()
-        means = family.mean_many(thetas, self.buffer.observations)  # (N, T, m, a), shared by densities and divergences
-        log_probs = family.log_prob_of_means(means, self.buffer.actions)
+        # (N, T, m, k), shared by the densities and the divergences
+        distributions = family.distributions_many(thetas, self.buffer.observations)
+        log_probs = family.log_prob_of(distributions, self.buffer.actions)
         log_weights = log_importance_weights_many(self.settings, self.buffer, log_probs)
         valid = np.all(log_weights <= 700.0, axis=(0, 1)) & ~np.any(np.isnan(log_weights), axis=(0, 1))
         weights = np.exp(np.where(valid, log_weights, -np.inf))
         estimate = self._estimates(weights)
-        log_error = 0.5 * (self.log_divergences(means) - np.log(self.n))
+        log_error = 0.5 * (self.log_divergences(distributions) - np.log(self.n))
         bound = estimate - self.penalty * self.return_spread * np.exp(np.minimum(log_error, 700.0))
         return np.where(valid, bound, -np.inf), weights
 

@@ -12,7 +12,7 @@ from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
-    from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
+    from sb3_mistransfer.common.distributions import PolicyDensity
 
 
 @runtime_checkable
@@ -30,7 +30,7 @@ class SamplingModel(TransitionModel, Protocol):
 
 
 #: ``() -> (density family, flat mean parameters)`` of the learner's current policy
-PolicyGetter = Callable[[], tuple["LinearGaussianFamily", np.ndarray]]
+PolicyGetter = Callable[[], tuple["PolicyDensity", np.ndarray]]
 #: ``is_terminal(next_obs) -> (N,) bool`` of an env family
 TerminalFn = Callable[[np.ndarray], np.ndarray]
 #: ``() -> {task key: (env id, task, transition model)}`` of the source tasks in the learner's data

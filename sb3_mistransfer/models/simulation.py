@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sb3_mistransfer.common.linear_gaussian import LinearGaussianFamily
+from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.models.base import TerminalFn, TransitionModel
 
 if TYPE_CHECKING:
@@ -26,9 +26,9 @@ SampleFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 
 @dataclass
 class Behaviour:
-    """A behaviour policy of simulated rows: density family and flat mean parameters."""
+    """A behaviour policy of simulated rows: density family and flat parameters."""
 
-    family: LinearGaussianFamily
+    family: PolicyDensity
     params: np.ndarray
 
 
@@ -65,10 +65,6 @@ class Rollouts:
         return self.observations[self.mask], self.actions[self.mask], self.next_observations[self.mask]
 
 
-def _signature(family: LinearGaussianFamily) -> str:
-    return repr((family.feature_map.config(), family.log_std.tobytes(), family.action_dim))
-
-
 def initial_states(buffer: "TrajectoryBuffer", n: int, rng: np.random.Generator) -> np.ndarray:
     """:return: ``(n, obs_dim)`` first states of uniformly drawn stored trajectories."""
     if len(buffer) == 0:
@@ -101,17 +97,14 @@ def simulate(
     action_dim = behaviours[0].family.action_dim
     groups: dict[str, list[int]] = {}
     for index, behaviour in enumerate(behaviours):
-        groups.setdefault(_signature(behaviour.family), []).append(index)
+        groups.setdefault(behaviour.family.key, []).append(index)
     plans = []
     for members in groups.values():
         family = behaviours[members[0]].family
         row_index = np.flatnonzero(np.isin(rows, members))
         if row_index.size == 0:
             continue
-        gains = np.stack([behaviours[b].params for b in rows[row_index]]).reshape(
-            row_index.size, family.action_dim, family.feature_map.n_features
-        )
-        plans.append((family, row_index, gains))
+        plans.append((family, row_index, np.stack([behaviours[b].params for b in rows[row_index]])))
     obs = np.zeros((n, horizon, obs_dim))
     actions = np.zeros((n, horizon, action_dim))
     next_obs = np.zeros((n, horizon, obs_dim))
@@ -120,9 +113,8 @@ def simulate(
     alive = np.ones(n, dtype=bool)
     for t in range(horizon):
         step_actions = np.empty((n, action_dim))
-        for family, row_index, gains in plans:
-            mean = np.einsum("rf,raf->ra", family.feature_map(state[row_index]), gains)
-            step_actions[row_index] = mean + np.exp(family.log_std) * rng.standard_normal(mean.shape)
+        for family, row_index, thetas in plans:
+            step_actions[row_index] = family.sample_per_row(thetas, state[row_index], rng)
         nxt = np.asarray(sample_next(state, step_actions, rng), dtype=np.float64)
         obs[:, t], actions[:, t], next_obs[:, t], mask[:, t] = state, step_actions, nxt, alive
         if is_terminal is not None:
@@ -150,7 +142,7 @@ def policy_prefix_log_densities(rollouts: Rollouts, components: Sequence["Stored
     out = np.zeros((*rollouts.mask.shape, len(components)))
     groups: dict[str, list[int]] = {}
     for j, comp in enumerate(components):
-        groups.setdefault(_signature(comp.family), []).append(j)
+        groups.setdefault(comp.family.key, []).append(j)
     for members in groups.values():
         family = components[members[0]].family
         per_step = family.log_prob_many(

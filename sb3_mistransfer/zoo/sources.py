@@ -48,8 +48,8 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import __version__
+from sb3_mistransfer.common.distributions import density_family
 from sb3_mistransfer.common.files import atomic_write
-from sb3_mistransfer.common.linear_gaussian import density_family
 from sb3_mistransfer.dataset import FORMAT_VERSION, TrajectoryDataset, collect_dataset
 
 #: environment variable that overrides the default cache folder
@@ -402,9 +402,9 @@ def plan_inline(
     except (TypeError, ValueError) as error:
         name = f"{where}.policy" if "policy class" in str(error) or "no known density" in str(error) else kwargs_where
         raise SourcesSpecError(f"{name}: {error}") from error
-    features = {k: v for k, v in family.density_kwargs().items() if k != "log_std_init"}
+    features = {k: v for k, v in family.kwargs().items() if k != "log_std_init"}
     description = f"{policy} on {source_env} with {features}"
-    params = _resolve_policy_params(spec.get("policy_params"), family.n_mean_params, description, f"{where}.policy_params")
+    params = _resolve_policy_params(spec.get("policy_params"), family.n_params, description, f"{where}.policy_params")
     cache = spec.get("cache", True)
     if not isinstance(cache, bool):
         raise SourcesSpecError(f"{where}.cache: expected true or false, got {cache!r}")
@@ -419,7 +419,7 @@ def plan_inline(
         env_id=source_env,
         tasks=tasks,
         policy=policy,
-        policy_kwargs=family.density_kwargs(),
+        policy_kwargs=family.kwargs(),
         policy_params=params,
         episodes_per_pair=episodes,
         seed=seed,

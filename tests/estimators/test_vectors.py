@@ -3,7 +3,7 @@ Reproduce every value of the shared reference file ``vectors/lqg_estimators.json
 
 The file (copied verbatim to ``data/``) fixes one small 1-D LQG dataset (bounds inactive) and the exact value of
 every estimator on it (semantics in its "about" field). Only the estimator functions and
-:class:`LinearGaussianFamily` are used here; the transition density is written by hand,
+:class:`GaussianDensity` are used here; the transition density is written by hand,
 ``log N(s'; A s + B clip(a, +-8), env_std^2)``, so a mismatch points at the estimators.
 """
 
@@ -17,7 +17,7 @@ import pytest
 from scipy.special import logsumexp
 
 from sb3_mistransfer import estimators as est
-from sb3_mistransfer.common.linear_gaussian import FeatureMap, LinearGaussianFamily
+from sb3_mistransfer.common.distributions import FeatureMap, GaussianDensity, LinearMap
 
 # A verbatim copy of the project's shared reference file ``vectors/lqg_estimators.json``.
 VECTORS = Path(__file__).parent / "data" / "lqg_estimators.json"
@@ -37,7 +37,7 @@ def data() -> dict[str, Any]:
     s, a, r, s_next = (np.asarray(raw[key], dtype=np.float64) for key in ("s", "a", "r", "s_next"))
     comp = np.asarray(raw["comp"], dtype=np.int64)
     n, horizon = s.shape
-    family = LinearGaussianFamily(FeatureMap("identity", obs_dim=1), action_dim=1, log_std=math.log(raw["policy_std"]))
+    family = GaussianDensity(LinearMap(FeatureMap("identity", obs_dim=1), 1), math.log(raw["policy_std"]))
     theta = np.array([raw["theta"]])
 
     def prefix(theta_j: float, A: float, B: float) -> np.ndarray:

@@ -19,8 +19,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.buffer import TrajectoryBuffer
-from sb3_mistransfer.common.behaviour_check import FALSE_ALARM_RATE, BehaviourPolicyMismatchWarning, residual_test
-from sb3_mistransfer.common.linear_gaussian import PAPER_LOG_STD, density_family
+from sb3_mistransfer.common.behaviour_check import FALSE_ALARM_RATE, BehaviourPolicyMismatchWarning
+from sb3_mistransfer.common.distributions import PAPER_LOG_STD, density_family
 from sb3_mistransfer.mis_gpomdp import mis_gpomdp as mis_gpomdp_module
 
 LQG = "mistransfer/LQG1D-v0"
@@ -153,12 +153,12 @@ def _check_calibration(env_id: str, seeds: range) -> None:
     """
     components = _components(env_id, seeds)
     rejections = sum(
-        residual_test(f, m.policy_params, o, a, k, false_alarm_rate=0.05).rejected for _, _, f, m, o, a, k in components
+        f.behaviour_test(m.policy_params, o, a, k, false_alarm_rate=0.05).rejected for _, _, f, m, o, a, k in components
     )
     n = len(components)
     low, high = stats.binom.ppf(0.0005, n, 0.05), stats.binom.isf(0.0005, n, 0.05)
     assert low <= rejections <= high, f"{env_id}: {rejections} of {n} components rejected at level 0.05"
-    assert not any(residual_test(f, m.policy_params, o, a, k).rejected for _, _, f, m, o, a, k in components), (
+    assert not any(f.behaviour_test(m.policy_params, o, a, k).rejected for _, _, f, m, o, a, k in components), (
         f"correct data of {env_id} flagged at the false-alarm rate {FALSE_ALARM_RATE}"
     )
     # ... and through the public path (a strict add refuses any flagged component)

@@ -624,7 +624,7 @@ def test_policy_only_save_load(tmp_path: Path, alias: str, kwargs_id: str) -> No
     assert type(loaded) is policy_class
     np.testing.assert_array_equal(loaded.get_params(), policy.get_params())
     np.testing.assert_array_equal(loaded.get_log_std(), policy.get_log_std())
-    assert loaded.density_family().density_kwargs() == policy.density_family().density_kwargs()
+    assert loaded.density_family().kwargs() == policy.density_family().kwargs()
     assert loaded.learn_log_std == policy.learn_log_std
     # a fixed std stays fixed after loading (a buffer, not a trainable parameter)
     assert ("log_std" in dict(loaded.named_parameters())) == policy.learn_log_std

@@ -23,7 +23,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 import envs  # noqa: F401
 from mis_gpomdp.monte_carlo import check
 from sb3_mistransfer import MISGPOMDP, collect_dataset
-from sb3_mistransfer.common.linear_gaussian import PAPER_LOG_STD
+from sb3_mistransfer.common.distributions import PAPER_LOG_STD
 from sb3_mistransfer.common.seeding import STREAMS, RunSeeds
 
 ENV_ID = "mistransfer/LQG1D-v0"

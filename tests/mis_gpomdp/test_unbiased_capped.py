@@ -36,7 +36,7 @@ from mis_gpomdp.monte_carlo import Verdict, check
 from mis_gpomdp.raw_rollouts import SIGMA, Episodes, component, identity_features, reference_gradient, rollouts, to_dataset
 from mis_gpomdp.transfer_problems import CARTPOLE, LQG, MINIGOLF, Replications, Scenario, TransferProblem
 from sb3_mistransfer import MISGPOMDP, collect_dataset
-from sb3_mistransfer.common.linear_gaussian import linear_gaussian_family
+from sb3_mistransfer.common.distributions import linear_density
 from sb3_mistransfer.estimators import weights_from_log
 
 TRANSFER = ["IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV"]
@@ -193,7 +193,7 @@ def kept_three(rule: str, n_reps: int, seed: int) -> dict[str, np.ndarray]:
     """
     problem = TransferProblem(TWINS)
     model = problem.model()
-    family = linear_gaussian_family({}, 1, 1)
+    family = linear_density({}, 1, 1)
     theta = np.asarray(TWINS.theta)
     rng = np.random.default_rng(seed)
     out: dict[str, list[float]] = {name: [] for name in (*TWIN_ESTIMATORS, "mean weight")}

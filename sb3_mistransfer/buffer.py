@@ -28,9 +28,9 @@ from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
 from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, Eviction, RewardFn, TrajectoryStorage, validate_cap
+from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import log_balance_weights
-from sb3_mistransfer.models.base import TransitionModel
 
 __all__ = ["CV_GROUPINGS", "CVGroups", "TrajectoryBuffer"]
 

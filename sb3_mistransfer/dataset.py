@@ -11,10 +11,9 @@ file is written to a temporary name and renamed, so a failing save never leaves 
 
 import errno
 import json
-import math
 import os
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -27,19 +26,22 @@ from sb3_mistransfer.common.distributions import (
     PolicyDensity,
     declared_policy_features,
     density_family,
+    density_for_spaces,
     with_declared_features,
 )
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.tasks import env_identity
 
 FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
-FORMAT_VERSION = 1
+#: 2: behaviour parameters are arrays (``policy_params``, ``policy_param_offsets``), not JSON lists; 1 still loads
+FORMAT_VERSION = 2
 ORIGINS = ("source", "target")
 _ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "lengths", "terminated", "truncated", "component")
 #: what a dataset file is, for the messages of :meth:`TrajectoryDataset.load`
 FILE_DESCRIPTION = (
     "a TrajectoryDataset file is the .npz archive (a zip of numpy arrays: observations, actions, rewards, "
-    "next_observations, lengths, terminated, truncated, component, and a JSON 'metadata' string) written by "
+    "next_observations, lengths, terminated, truncated, component, policy_params, policy_param_offsets, and a "
+    "JSON 'metadata' string) written by "
     "TrajectoryDataset.save or MISGPOMDP.save_dataset"
 )
 
@@ -103,20 +105,31 @@ class Component:
         """Identity of the task (env id + parameters), used to match components with transition models."""
         return task_key(self.env_id, self.task)
 
-    def to_json(self) -> dict[str, Any]:
-        return {
+    @property
+    def params_summary(self) -> str:
+        """The behaviour parameters for a message: all of a small vector, a digest of a network's."""
+        params = self.policy_params
+        if params.size <= 8:
+            return str(params.tolist())
+        return f"<{params.size} values, norm {float(np.linalg.norm(params)):.4g}, first {params[:3].tolist()}>"
+
+    def to_json(self, with_params: bool = True) -> dict[str, Any]:
+        """:param with_params: include the behaviour parameters as a JSON list (datasets store them as arrays)"""
+        record = {
             "env_id": self.env_id,
             "task": self.task,
             "policy": self.policy,
             "policy_kwargs": self.policy_kwargs,
-            "policy_params": self.policy_params.tolist(),
             "origin": self.origin,
             "info": self.info,
         }
+        return record | {"policy_params": self.policy_params.tolist()} if with_params else record
 
     @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> "Component":
-        missing = {"env_id", "task", "policy", "policy_params"} - set(data)
+    def from_json(cls, data: Mapping[str, Any], policy_params: np.ndarray | None = None) -> "Component":
+        """:param policy_params: the behaviour parameters when the record does not hold them (format 2)"""
+        required = {"env_id", "task", "policy"} | ({"policy_params"} if policy_params is None else set())
+        missing = required - set(data)
         if missing:
             raise ValueError(f"component metadata lacks {sorted(missing)}")
         return cls(
@@ -124,7 +137,7 @@ class Component:
             task=data["task"],
             policy=data["policy"],
             policy_kwargs=data.get("policy_kwargs", {}),
-            policy_params=np.asarray(data["policy_params"], dtype=np.float64),
+            policy_params=np.asarray(data["policy_params"] if policy_params is None else policy_params, dtype=np.float64),
             origin=data.get("origin", "source"),
             info=data.get("info", {}),
         )
@@ -282,7 +295,7 @@ class TrajectoryDataset:
                 "env_id": c.env_id,
                 "task": c.task,
                 "origin": c.origin,
-                "policy_params": c.policy_params.tolist(),
+                "policy_params": c.policy_params.tolist() if c.policy_params.size <= 8 else c.params_summary,
                 "episodes": int(sizes[j]),
                 "mean_return": float(returns[self.component == j].mean()),
             }
@@ -392,9 +405,12 @@ class TrajectoryDataset:
         metadata = {
             "format": FORMAT_NAME,
             "format_version": FORMAT_VERSION,
-            "components": [c.to_json() for c in self.components],
+            "components": [c.to_json(with_params=False) for c in self.components],
         }
         arrays = {key: getattr(self, key) for key in _ARRAY_KEYS}
+        sizes = [c.policy_params.size for c in self.components]
+        arrays["policy_params"] = np.concatenate([np.zeros(0), *(c.policy_params for c in self.components)])
+        arrays["policy_param_offsets"] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         arrays["metadata"] = np.array(json.dumps(metadata))
         atomic_write(path, lambda stream: np.savez_compressed(stream, **arrays))
         return path
@@ -447,7 +463,11 @@ class TrajectoryDataset:
             )
         if not isinstance(metadata.get("components"), list) or not all(isinstance(c, dict) for c in metadata["components"]):
             raise ValueError(f"{path}: corrupt metadata: 'components' must be a list of component records")
-        components = [Component.from_json(c) for c in metadata["components"]]
+        records = metadata["components"]
+        if metadata.get("format_version", 0) < 2:  # format 1: the parameters are JSON lists in the records
+            return cls(**{key: contents[key] for key in _ARRAY_KEYS}, components=[Component.from_json(c) for c in records])
+        params = _component_params(path, contents, len(records))
+        components = [Component.from_json(c, p) for c, p in zip(records, params, strict=True)]
         return cls(**{key: contents[key] for key in _ARRAY_KEYS}, components=components)
 
     # -- construction from episodes -----------------------------------------------------------------------------
@@ -497,6 +517,27 @@ def _episode_horizon(env: gym.Env) -> int:
             f"environment {env.spec.id if env.spec else env} has no finite horizon; pass max_episode_steps in the task"
         )
     return int(horizon)
+
+
+def _component_params(path: Path, contents: Mapping[str, np.ndarray], n_components: int) -> list[np.ndarray]:
+    """The behaviour parameters of format 2: one flat array cut at ``policy_param_offsets``."""
+    if "policy_params" not in contents or "policy_param_offsets" not in contents:
+        raise ValueError(f"{path} is not a TrajectoryDataset archive: missing policy_params arrays; {FILE_DESCRIPTION}")
+    flat, offsets = contents["policy_params"], contents["policy_param_offsets"]
+    if (
+        flat.ndim != 1
+        or offsets.ndim != 1
+        or offsets.shape[0] != n_components + 1
+        or not np.issubdtype(offsets.dtype, np.integer)
+        or offsets[0] != 0
+        or offsets[-1] != flat.shape[0]
+        or np.any(np.diff(offsets) < 1)
+    ):
+        raise ValueError(
+            f"{path}: corrupt behaviour parameters: {flat.shape[0]} values cut at offsets {offsets[:5].tolist()}... "
+            f"do not give one non-empty vector to each of {n_components} components"
+        )
+    return [flat[offsets[j] : offsets[j + 1]] for j in range(n_components)]
 
 
 @dataclass
@@ -592,11 +633,12 @@ def collect_dataset(
         try:
             horizon = _episode_horizon(env)
             obs_space, action_space = env.observation_space, env.action_space
-            if not isinstance(obs_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
-                raise ValueError(f"{env_id} must have Box observation and action spaces")
-            obs_dim, action_dim = int(math.prod(obs_space.shape)), int(math.prod(action_space.shape))
+            if not isinstance(obs_space, gym.spaces.Box) or not isinstance(
+                action_space, (gym.spaces.Box, gym.spaces.Discrete)
+            ):
+                raise ValueError(f"{env_id} must have a Box observation space and a Box or Discrete action space")
             kwargs = with_declared_features(policy, policy_kwargs, declared_policy_features(env))
-            family = density_family(policy, kwargs, obs_dim, action_dim)
+            family = density_for_spaces(policy, kwargs, obs_space, action_space)
             if params.shape[1] != family.n_params:
                 raise ValueError(
                     f"policy_params rows have {params.shape[1]} entries but {policy} with {dict(kwargs or {})} on "
@@ -653,7 +695,7 @@ def _collect_batched(
     family = tasks[0].family  # the same for every task of the env (its spaces are)
     simulation = FirstEpisodes(env_id, [t.make_kwargs for t in tasks], [n] * len(tasks), [t.env_seed for t in tasks])
     rngs = [np.random.default_rng(t.policy_seed) for t in tasks]
-    thetas = np.repeat(params, episodes_per_pair, axis=0)
+    policy_of_copy = np.repeat(np.arange(params.shape[0]), episodes_per_pair)
     horizon = max(t.horizon for t in tasks)
     total = simulation.n
     block = _EpisodeBlock.empty(total, horizon, family.obs_dim, family.action_dim)
@@ -664,7 +706,7 @@ def _collect_batched(
         running = simulation.running.copy()
         for rng, task_rows in zip(rngs, simulation.rows, strict=True):
             if running[task_rows].any():
-                actions[task_rows] = family.sample_per_row(thetas, obs[task_rows], rng)
+                actions[task_rows] = family.sample_per_row(params, policy_of_copy, obs[task_rows], rng)
         clipped = np.clip(actions, simulation.action_low, simulation.action_high).reshape((total, *action_shape))
         # whole columns: the simulation returns zeros for the finished episodes, whose padding stays zero
         next_obs, block.rewards[:, t], terminated, truncated = simulation.step(clipped)
@@ -713,13 +755,19 @@ def _run_episode(
     row: int,
 ) -> None:
     obs, _ = env.reset(seed=seed)
-    low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
+    space = env.action_space
+    if isinstance(space, gym.spaces.Discrete):
+        env_action: Callable[[np.ndarray], Any] = lambda action: int(action[0])  # noqa: E731
+    else:
+        low, high = space.low, space.high  # type: ignore[attr-defined]
+        env_action = lambda action: np.clip(action.reshape(space.shape), low, high)  # noqa: E731
+    sample = family.sampler(theta)
     terminated = truncated = False
     t = 0
     while not (terminated or truncated):
         flat_obs = np.asarray(obs, dtype=np.float64).reshape(-1)
-        action = family.sample(theta, flat_obs[None], rng)[0]
-        next_obs, reward, terminated, truncated, _ = env.step(np.clip(action.reshape(env.action_space.shape), low, high))
+        action = sample(flat_obs[None], rng)[0]
+        next_obs, reward, terminated, truncated, _ = env.step(env_action(action))
         block.observations[row, t] = flat_obs
         block.actions[row, t] = action
         block.rewards[row, t] = float(reward)

@@ -157,7 +157,7 @@ def test_collect_dataset_polynomial_policy_and_terminal_episodes() -> None:
         ({"policy_params": [[-0.1, 0.3]]}, "2 entries"),
         ({"policy_params": [[np.nan]]}, "finite"),
         ({"policy_params": np.zeros((0, 1))}, "non-empty"),
-        ({"policy": "MlpPolicy"}, "no known density"),
+        ({"policy": "CnnPolicy"}, "no known density"),
     ],
 )
 def test_collect_dataset_validation(kwargs: dict[str, Any], match: str) -> None:
@@ -177,11 +177,78 @@ def test_save_load_round_trip_is_exact(tmp_path: Path, lqg_dataset: TrajectoryDa
     # plain numpy, no pickle: every entry is an ordinary array; the metadata is a JSON string
     with np.load(path, allow_pickle=False) as archive:
         contents = {key: archive[key] for key in archive.files}
-    assert set(contents) == {*ARRAYS, "metadata"}
+    assert set(contents) == {*ARRAYS, "policy_params", "policy_param_offsets", "metadata"}
     metadata = json.loads(str(contents["metadata"]))
-    assert metadata["format"] == FORMAT_NAME
+    assert metadata["format"] == FORMAT_NAME and metadata["format_version"] == 2
     assert len(metadata["components"]) == lqg_dataset.n_components
+    # behaviour parameters are arrays, not JSON lists
+    assert all("policy_params" not in record for record in metadata["components"])
+    expected = np.concatenate([c.policy_params for c in lqg_dataset.components])
+    np.testing.assert_array_equal(contents["policy_params"], expected)
+    np.testing.assert_array_equal(contents["policy_param_offsets"], np.arange(lqg_dataset.n_components + 1))
     assert all(contents[key].dtype != object for key in contents)
+
+
+def _rewrite_archive(path: Path, change: Any) -> None:
+    with np.load(path, allow_pickle=False) as archive:
+        contents = {key: archive[key] for key in archive.files}
+    change(contents)
+    np.savez_compressed(path, **contents)
+
+
+def test_format_1_archives_still_load(tmp_path: Path, lqg_dataset: TrajectoryDataset) -> None:
+    path = lqg_dataset.save(tmp_path / "sources.npz")
+
+    def to_format_1(contents: dict[str, np.ndarray]) -> None:
+        metadata = json.loads(str(contents["metadata"]))
+        metadata["format_version"] = 1
+        metadata["components"] = [c.to_json() for c in lqg_dataset.components]
+        contents["metadata"] = np.array(json.dumps(metadata))
+        del contents["policy_params"], contents["policy_param_offsets"]
+
+    _rewrite_archive(path, to_format_1)
+    assert_same(TrajectoryDataset.load(path), lqg_dataset)
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda c: c.pop("policy_param_offsets"), "missing policy_params arrays"),
+        (lambda c: c.update(policy_param_offsets=c["policy_param_offsets"][:-1]), "corrupt behaviour parameters"),
+        (lambda c: c.update(policy_params=c["policy_params"][:-1]), "corrupt behaviour parameters"),
+        (lambda c: c.update(policy_param_offsets=c["policy_param_offsets"].astype(np.float64)), "corrupt behaviour"),
+    ],
+)
+def test_corrupt_behaviour_parameters_are_refused(
+    tmp_path: Path, lqg_dataset: TrajectoryDataset, change: Any, match: str
+) -> None:
+    path = lqg_dataset.save(tmp_path / "sources.npz")
+    _rewrite_archive(path, change)
+    with pytest.raises(ValueError, match=match):
+        TrajectoryDataset.load(path)
+
+
+def test_mlp_and_categorical_behaviours_round_trip(tmp_path: Path) -> None:
+    mlp = {"net_arch": [8, 8], "activation_fn": "relu"}
+    n_params = 4 * 8 + 8 + 8 * 8 + 8 + 8 + 1
+    rng = np.random.default_rng(0)
+    params = 0.3 * rng.standard_normal((2, n_params))
+    gaussian = collect_dataset(
+        "mistransfer/ContinuousCartPole-v0", [{}], params, 3, seed=0, policy="MlpPolicy", policy_kwargs=mlp
+    )
+    categorical = collect_dataset(
+        "mistransfer/DiscreteCartPole-v0", [{}], 0.3 * rng.standard_normal((2, 4 * 8 + 8 + 8 * 8 + 8 + 2 * 8 + 2)), 3,
+        seed=0, policy="MlpPolicy", policy_kwargs=mlp,
+    )  # fmt: skip
+    for ds in (gaussian, categorical):
+        loaded = TrajectoryDataset.load(ds.save(tmp_path / "mlp.npz"))
+        assert_same(loaded, ds)
+        for a, b in zip(loaded.components, ds.components, strict=True):
+            assert a.policy == "MlpPolicy" and a.policy_kwargs == b.policy_kwargs
+            np.testing.assert_array_equal(a.policy_params, b.policy_params)
+    assert categorical.components[0].policy_kwargs["n_actions"] == 2
+    assert set(np.unique(categorical.actions[categorical.mask])) <= {0.0, 1.0}
+    np.testing.assert_array_equal(gaussian.components[1].policy_params, params[1])
 
 
 def test_save_appends_suffix_and_round_trips_variable_lengths(tmp_path: Path) -> None:
@@ -266,10 +333,8 @@ def test_loading_corrupt_or_foreign_files_gives_clear_errors(tmp_path: Path) -> 
     no_components = {key: value for key, value in metadata.items() if key != "components"}
     with pytest.raises(ValueError, match="components"):
         TrajectoryDataset.load(variant("no_components.npz", metadata=np.array(json.dumps(no_components))))
-    without_theta = {
-        **metadata,
-        "components": [{k: v for k, v in c.items() if k != "policy_params"} for c in metadata["components"]],
-    }
+    # a format-1 record without its parameters
+    without_theta = {**metadata, "format_version": 1}
     with pytest.raises(ValueError, match="policy_params"):
         TrajectoryDataset.load(variant("no_theta.npz", metadata=np.array(json.dumps(without_theta))))
     with pytest.raises(ValueError, match="shape"):
@@ -385,7 +450,7 @@ def test_dataset_validation_names_the_problem() -> None:
     with pytest.raises(TypeError, match="Component"):
         TrajectoryDataset(**arrays, components=[ds.components[0], {"env_id": LQG}])  # type: ignore[list-item]
     with pytest.raises(ValueError, match="no known density"):
-        TrajectoryDataset(**arrays, components=[ds.components[0], component(policy="MlpPolicy")])
+        TrajectoryDataset(**arrays, components=[ds.components[0], component(policy="CnnPolicy")])
 
 
 def test_component_validation_names_the_problem() -> None:

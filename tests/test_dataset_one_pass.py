@@ -85,7 +85,7 @@ def one_vec_env_per_task(
         obs = np.asarray(venv.reset(), dtype=np.float64).reshape(n, -1)
         running = np.ones(n, dtype=bool)
         for t in range(horizon):
-            actions = family.sample_per_row(thetas, obs, rng)
+            actions = family.sample_per_row(thetas, np.arange(n), obs, rng)
             new_obs, rewards, dones, infos = venv.step(np.clip(actions, venv.action_space.low, venv.action_space.high))
             for i in np.flatnonzero(running):
                 seen = infos[i]["terminal_observation"] if dones[i] else new_obs[i]

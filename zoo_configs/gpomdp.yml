@@ -36,3 +36,11 @@ mistransfer/Minigolf-v0:
   optimizer: adam
   learning_rate: !!float 1e-2
   batch_episodes: 10
+
+mistransfer/DiscreteCartPole-v0:
+  n_timesteps: !!float 1e5
+  policy: LinearPolicy
+  estimator: GPOMDP
+  optimizer: adam
+  learning_rate: 0.03
+  batch_episodes: 10

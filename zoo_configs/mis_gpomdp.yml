@@ -105,3 +105,31 @@ mistransfer/Minigolf-v0:
       - [0.661, 10.621, -10.839, 5.103]
       - [0.734, 11.801, -12.044, 5.670]
     episodes_per_pair: 40
+
+# Discrete cart-pole (not in the paper): the continuous cart-pole's noisy dynamics with a bang-bang force of
+# +-10 N (Discrete(2)) and a categorical policy softmax(Theta s) (LinearPolicy on Discrete actions: 2 x 4
+# parameters). PD-MIS as the continuous cart-pole, Adam 0.03 (the library default); 5 source tasks as there,
+# behaviour policies whose logit difference is k/5 * [0.1, 0.5, 3.0, 1.0] . s (k = 1..5), 10 episodes per pair.
+# An MLP policy: -params policy:MlpPolicy "policy_kwargs:dict(net_arch=[64, 64])" sources:None (behaviour
+# networks are given as a saved dataset, sources: path/to/data.npz).
+mistransfer/DiscreteCartPole-v0:
+  n_timesteps: !!float 1e5
+  policy: LinearPolicy
+  estimator: PD-MIS
+  model_estimator: ideal
+  optimizer: adam
+  learning_rate: 0.03
+  adaptive_batch: true
+  n_min: 3
+  ess_min: 20
+  sources:
+    sampler: {masscart: [0.8, 1.2], length: [0.3, 0.7]}
+    n_tasks: 5
+    seed: null
+    policy_params:
+      - [0, 0, 0, 0, 0.02, 0.10, 0.6, 0.2]
+      - [0, 0, 0, 0, 0.04, 0.20, 1.2, 0.4]
+      - [0, 0, 0, 0, 0.06, 0.30, 1.8, 0.6]
+      - [0, 0, 0, 0, 0.08, 0.40, 2.4, 0.8]
+      - [0, 0, 0, 0, 0.10, 0.50, 3.0, 1.0]
+    episodes_per_pair: 10

@@ -47,6 +47,8 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 #: ``outputs(obs (..., obs_dim)) -> (..., n_outputs)`` at fixed parameters
 BoundOutputs = Callable[[np.ndarray], np.ndarray]
+#: ``(outputs of a block of rows, the rows) -> cotangents of those rows`` (:meth:`OutputMap.vjp_with`)
+CotangentFn = Callable[[np.ndarray, slice], np.ndarray]
 
 
 # -- output maps -----------------------------------------------------------------------------------------------------
@@ -128,12 +130,22 @@ class OutputMap(ABC):
         """``(..., m, n_outputs)`` outputs at each of ``thetas`` ``(m, n_params)``."""
 
     @abstractmethod
-    def outputs_per_row(self, thetas: np.ndarray, obs: np.ndarray) -> np.ndarray:
-        """``(N, n_outputs)``: row ``i`` of ``obs`` ``(N, obs_dim)`` at its own ``thetas[i]`` ``(N, n_params)``."""
+    def outputs_per_row(self, thetas: np.ndarray, index: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """``(N, n_outputs)``: row ``i`` of ``obs`` ``(N, obs_dim)`` at ``thetas[index[i]]`` (``thetas`` ``(m, n_params)``)."""
 
     @abstractmethod
     def vjp(self, theta: np.ndarray, obs: np.ndarray, cotangents: np.ndarray) -> np.ndarray:
         """``(n_params,)`` ``sum_i J_i^T c_i`` of states ``(N, obs_dim)`` and cotangents ``(N, n_outputs)``."""
+
+    def vjp_with(self, theta: np.ndarray, obs: np.ndarray, cotangent_of: CotangentFn) -> np.ndarray:
+        """
+        :meth:`vjp` with cotangents computed from the outputs (one forward pass where the map chunks its rows).
+
+        :param cotangent_of: ``(outputs (B, n_outputs), rows slice) -> (B, n_outputs)`` cotangents of those rows
+        :return: ``(n_params,)``
+        """
+        obs = np.asarray(obs, dtype=np.float64).reshape(-1, self.obs_dim)
+        return self.vjp(theta, obs, cotangent_of(self.outputs(theta, obs), slice(0, obs.shape[0])))
 
     @abstractmethod
     def per_sample_vjp(self, theta: np.ndarray, obs: np.ndarray, cotangents: np.ndarray) -> np.ndarray:
@@ -193,10 +205,10 @@ class LinearMap(OutputMap):
         gains = thetas.reshape(thetas.shape[0], self.n_outputs, self.feature_map.n_features)
         return np.einsum("...f,maf->...ma", self.feature_map(obs), gains)
 
-    def outputs_per_row(self, thetas: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    def outputs_per_row(self, thetas: np.ndarray, index: np.ndarray, obs: np.ndarray) -> np.ndarray:
         thetas = self.check_many(thetas)
         gains = thetas.reshape(thetas.shape[0], self.n_outputs, self.feature_map.n_features)
-        return np.einsum("nf,naf->na", self.feature_map(obs), gains)
+        return np.einsum("nf,naf->na", self.feature_map(obs), gains[np.asarray(index)])
 
     def vjp(self, theta: np.ndarray, obs: np.ndarray, cotangents: np.ndarray) -> np.ndarray:
         return (np.asarray(cotangents).T @ self.feature_map(obs)).reshape(-1)
@@ -277,6 +289,10 @@ class PolicyDensity(ABC):
         """``(..., m, k)`` the action distributions under each of ``thetas``."""
 
     @abstractmethod
+    def distributions_of(self, outputs: np.ndarray) -> np.ndarray:
+        """``(..., k)`` distribution arrays of output-map outputs ``(..., n_outputs)``."""
+
+    @abstractmethod
     def log_prob_of(self, distributions: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(..., m)`` log-densities of ``actions`` ``(..., action_dim)`` under ``distributions`` ``(..., m, k)``."""
 
@@ -328,13 +344,16 @@ class PolicyDensity(ABC):
         obs = np.asarray(obs, dtype=np.float64).reshape(-1, self.obs_dim)
         actions = np.asarray(actions, dtype=np.float64).reshape(obs.shape[0], -1)
         coefficients = np.asarray(coefficients, dtype=np.float64).reshape(-1)
-        distributions = self.distributions(theta, obs)
-        cotangents = self.score_cotangents(distributions, actions) * coefficients[:, None]
-        gradient = self.output_map.vjp(theta, obs, cotangents)
-        extras = self.extra_scores(distributions, actions)
-        if extras.shape[1]:
-            gradient = np.concatenate([gradient, coefficients @ extras])
-        return gradient
+        extra_total = np.zeros(self.n_gradient - self.n_params)
+
+        def cotangent_of(outputs: np.ndarray, rows: slice) -> np.ndarray:
+            distributions = self.distributions_of(outputs)
+            if extra_total.shape[0]:
+                extra_total[:] += coefficients[rows] @ self.extra_scores(distributions, actions[rows])
+            return self.score_cotangents(distributions, actions[rows]) * coefficients[rows, None]
+
+        gradient = self.output_map.vjp_with(theta, obs, cotangent_of)
+        return np.concatenate([gradient, extra_total]) if extra_total.shape[0] else gradient
 
     # -- sampling ------------------------------------------------------------------------------------------------------
 
@@ -347,8 +366,8 @@ class PolicyDensity(ABC):
         """:meth:`sample` at fixed parameters, resolved once (rollouts): same draws, same actions."""
 
     @abstractmethod
-    def sample_per_row(self, thetas: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """``(N, action_dim)``: one action per row under its own parameters ``thetas[i]``."""
+    def sample_per_row(self, thetas: np.ndarray, index: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``(N, action_dim)``: one action per row of ``obs`` under its parameters ``thetas[index[i]]``."""
 
     @abstractmethod
     def mode(self, theta: np.ndarray, obs: np.ndarray) -> np.ndarray:
@@ -454,6 +473,9 @@ class GaussianDensity(PolicyDensity):
     def distributions(self, theta: np.ndarray, obs: np.ndarray) -> np.ndarray:
         return self._with_log_std(self.mean(theta, obs))
 
+    def distributions_of(self, outputs: np.ndarray) -> np.ndarray:
+        return self._with_log_std(outputs)
+
     def distributions_many(self, thetas: np.ndarray, obs: np.ndarray) -> np.ndarray:
         return self._with_log_std(self.mean_many(thetas, obs))
 
@@ -493,8 +515,8 @@ class GaussianDensity(PolicyDensity):
 
         return sample
 
-    def sample_per_row(self, thetas: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        mean = self.output_map.outputs_per_row(thetas, obs)
+    def sample_per_row(self, thetas: np.ndarray, index: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        mean = self.output_map.outputs_per_row(thetas, index, obs)
         return mean + np.exp(self.log_std) * rng.standard_normal(mean.shape)
 
     def mode(self, theta: np.ndarray, obs: np.ndarray) -> np.ndarray:
@@ -552,6 +574,9 @@ class CategoricalDensity(PolicyDensity):
     def distributions(self, theta: np.ndarray, obs: np.ndarray) -> np.ndarray:
         return log_softmax(self.output_map.outputs(theta, obs), axis=-1)
 
+    def distributions_of(self, outputs: np.ndarray) -> np.ndarray:
+        return log_softmax(outputs, axis=-1)
+
     def distributions_many(self, thetas: np.ndarray, obs: np.ndarray) -> np.ndarray:
         return log_softmax(self.output_map.outputs_many(thetas, obs), axis=-1)
 
@@ -582,8 +607,8 @@ class CategoricalDensity(PolicyDensity):
         outputs = self.output_map.bind(theta)
         return lambda obs, rng: self._draw(log_softmax(outputs(obs), axis=-1), rng)
 
-    def sample_per_row(self, thetas: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return self._draw(log_softmax(self.output_map.outputs_per_row(thetas, obs), axis=-1), rng)
+    def sample_per_row(self, thetas: np.ndarray, index: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self._draw(log_softmax(self.output_map.outputs_per_row(thetas, index, obs), axis=-1), rng)
 
     def mode(self, theta: np.ndarray, obs: np.ndarray) -> np.ndarray:
         return np.argmax(self.output_map.outputs(theta, obs), axis=-1)[..., None].astype(np.float64)
@@ -693,6 +718,31 @@ def density_family(
             "(register another with sb3_mistransfer.common.distributions.register_policy_density)"
         )
     return POLICY_DENSITIES[policy](dict(policy_kwargs or {}), obs_dim, action_dim, learn_log_std)
+
+
+def density_for_spaces(
+    policy: str, policy_kwargs: Mapping[str, Any] | None, observation_space: Any, action_space: Any
+) -> PolicyDensity:
+    """
+    :func:`density_family` of a behaviour policy on an env's spaces: a ``Box`` action space gives a Gaussian, a
+    ``Discrete(n)`` one a categorical over its ``n`` actions (``n_actions`` is added to the kwargs).
+
+    :param observation_space: a ``Box`` space (flattened)
+    :param action_space: a ``Box`` or ``Discrete`` space
+    :raises ValueError: for any other space
+    """
+    from gymnasium import spaces
+
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(f"observation spaces must be Box, got {observation_space}")
+    kwargs = dict(policy_kwargs or {})
+    obs_dim = int(np.prod(observation_space.shape))
+    if isinstance(action_space, spaces.Discrete):
+        kwargs["n_actions"] = int(action_space.n)
+        return density_family(policy, kwargs, obs_dim, 1)
+    if isinstance(action_space, spaces.Box):
+        return density_family(policy, kwargs, obs_dim, int(np.prod(action_space.shape)))
+    raise ValueError(f"action spaces must be Box or Discrete, got {action_space}")
 
 
 # -- what an env may declare about the policies of its tasks -------------------------------------------------------

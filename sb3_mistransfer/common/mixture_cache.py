@@ -37,9 +37,9 @@ from sb3_mistransfer.common.trajectory_storage import (
     TrajectoryStorage,
     compact_rows,
 )
+from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.dataset import Component
 from sb3_mistransfer.estimators import mixture_control_variates
-from sb3_mistransfer.models.base import TransitionModel
 
 CVGroups = Literal["task", "component", "none"]
 CV_GROUPINGS = ("task", "component", "none")
@@ -290,7 +290,7 @@ class MixtureCache:
             meta = prepared.meta
             bad = int(np.flatnonzero(~np.isfinite(own))[0])
             raise ValueError(
-                f"trajectory {bad} of component {meta.env_id} {meta.task} (theta {meta.policy_params.tolist()}) has zero "
+                f"trajectory {bad} of component {meta.env_id} {meta.task} (theta {meta.params_summary}) has zero "
                 "density under its own behaviour policy and task model: the data do not match their metadata"
             )
         old_rows = None

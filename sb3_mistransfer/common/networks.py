@@ -10,15 +10,16 @@ Architecture (SB3's conventions): ``net_arch`` hidden layers of ``activation_fn`
 parameters are flattened in the module's order (``torch.nn.utils.parameters_to_vector``).
 """
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import torch as th
+from scipy.special import expit
 from torch import nn
 from torch.func import functional_call, grad, vmap
 
-from sb3_mistransfer.common.distributions import BoundOutputs, OutputMap
+from sb3_mistransfer.common.distributions import BoundOutputs, CotangentFn, OutputMap
 
 DEFAULT_NET_ARCH = (64, 64)
 DEFAULT_ACTIVATION = "tanh"
@@ -30,6 +31,15 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
     "leaky_relu": nn.LeakyReLU,
     "sigmoid": nn.Sigmoid,
     "identity": nn.Identity,
+}
+#: the same activations on numpy arrays (torch's defaults: ELU alpha 1, LeakyReLU slope 0.01)
+_NUMPY_ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "tanh": np.tanh,
+    "relu": lambda x: np.maximum(x, 0.0),
+    "elu": lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0.0))),
+    "leaky_relu": lambda x: np.where(x > 0, x, 0.01 * x),
+    "sigmoid": expit,
+    "identity": lambda x: x,
 }
 #: floats per chunk of activations (rows x widest layer x parameter sets): bounds the memory of every call
 _CHUNK_FLOATS = 2**22
@@ -140,25 +150,30 @@ class MlpMap(OutputMap):
                 out[start : start + step] = chunk.permute(1, 0, 2).numpy()
         return out.reshape(*obs.shape[:-1], m, self.n_outputs)
 
-    def outputs_per_row(self, thetas: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    def outputs_per_row(self, thetas: np.ndarray, index: np.ndarray, obs: np.ndarray) -> np.ndarray:
         thetas = self.check_many(thetas)
-        unique, inverse = np.unique(thetas, axis=0, return_inverse=True)
+        index = np.asarray(index).reshape(-1)
         obs = np.asarray(obs, dtype=np.float64).reshape(-1, self.obs_dim)
         out = np.empty((obs.shape[0], self.n_outputs))
-        for k, theta in enumerate(unique):
-            rows = np.flatnonzero(inverse.reshape(-1) == k)
-            out[rows] = self.outputs(theta, obs[rows])
+        for k in np.unique(index):
+            rows = np.flatnonzero(index == k)
+            out[rows] = self.bind(thetas[k])(obs[rows])
         return out
 
     def vjp(self, theta: np.ndarray, obs: np.ndarray, cotangents: np.ndarray) -> np.ndarray:
+        weights = np.asarray(cotangents, dtype=np.float64).reshape(-1, self.n_outputs)
+        return self.vjp_with(theta, obs, lambda outputs, rows: weights[rows])
+
+    def vjp_with(self, theta: np.ndarray, obs: np.ndarray, cotangent_of: CotangentFn) -> np.ndarray:
         params = self._tensor(self.check_params(theta)).clone().requires_grad_(True)
         flat = np.asarray(obs, dtype=np.float64).reshape(-1, self.obs_dim)
-        weights = np.asarray(cotangents, dtype=np.float64).reshape(flat.shape[0], self.n_outputs)
         total = th.zeros(self.n_params, dtype=th.float64)
         step = self._rows(flat.shape[0], 2)
         for start in range(0, flat.shape[0], step):
-            out = self._forward(params, self._tensor(flat[start : start + step]))
-            (gradient,) = th.autograd.grad(out, params, grad_outputs=self._tensor(weights[start : start + step]))
+            rows = slice(start, min(start + step, flat.shape[0]))
+            out = self._forward(params, self._tensor(flat[rows]))
+            cotangents = cotangent_of(out.detach().numpy(), rows)
+            (gradient,) = th.autograd.grad(out, params, grad_outputs=self._tensor(cotangents))
             total += gradient
         return total.numpy()
 
@@ -180,16 +195,23 @@ class MlpMap(OutputMap):
         return out.reshape(*obs.shape[:-1], self.n_params)
 
     def bind(self, theta: np.ndarray) -> BoundOutputs:
-        params = self._tensor(self.check_params(theta)).clone()
+        # numpy matrix products: a rollout's one-state forward costs microseconds, torch's dispatch a millisecond
+        params = self.check_params(theta)
+        layers, start = [], 0
+        for (_, shape), size in zip(self.shapes, self.sizes, strict=True):
+            layers.append(params[start : start + size].reshape(shape).copy())
+            start += size
+        weights, biases = layers[0::2], layers[1::2]
+        activation = _NUMPY_ACTIVATIONS[self.activation]
 
         def outputs(obs: np.ndarray) -> np.ndarray:
             obs = np.asarray(obs, dtype=np.float64)
-            with th.no_grad():
-                return (
-                    self._forward(params, self._tensor(obs.reshape(-1, self.obs_dim)))
-                    .numpy()
-                    .reshape(*obs.shape[:-1], self.n_outputs)
-                )
+            hidden = obs.reshape(-1, self.obs_dim)
+            for layer, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+                hidden = hidden @ weight.T + bias
+                if layer < len(weights) - 1:
+                    hidden = activation(hidden)
+            return hidden.reshape(*obs.shape[:-1], self.n_outputs)
 
         return outputs
 

@@ -429,7 +429,7 @@ class TrajectoryStorage:
             return
         message = (
             f"{name}: its actions are not explained by its recorded behaviour policy ({meta.policy}, policy_params "
-            f"{meta.policy_params.tolist()}, {meta.policy_kwargs}): {outcome.describe()}; its importance weights would "
+            f"{meta.params_summary}, {meta.policy_kwargs}): {outcome.describe()}; its importance weights would "
             "be wrong (check the component's policy_params and log_std_init)"
         )
         if mode == "error":

@@ -223,6 +223,8 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
         raise ValueError(f"unknown cv_groups {model.cv_groups!r}; expected one of {CV_GROUPINGS}")
     if model.baseline not in BASELINES:
         raise ValueError(f"unknown baseline {model.baseline!r}; expected one of {BASELINES}")
+    if model.dense_scores is not None and not isinstance(model.dense_scores, bool):
+        raise ValueError(f"dense_scores must be True, False or None (automatic), got {model.dense_scores!r}")
     _check_batch_settings(model)
     _validate_cap(model)
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).

@@ -4,6 +4,13 @@ return estimates (pure functions of :mod:`sb3_mistransfer.estimators`).
 
 Transfer estimators (IS ... PDCV) use every stored trajectory with importance weights; GPOMDP and REINFORCE use
 the last target batch alone with weights one. Both read the same :class:`TrajectoryBuffer`.
+
+Each estimator has two forms. The **dense** one holds the cumulative scores ``(n, T, d)`` and fits its baselines and
+control variates per coordinate; it is used while the policy has at most :data:`DENSE_SCORE_MAX_COORDINATES`
+gradient coordinates (every linear policy of the shipped envs). Beyond that (an MLP) the **surrogate** form computes
+per-step coefficients and one vector-Jacobian product through the policy
+(:mod:`sb3_mistransfer.estimators.surrogates`): exactly the same estimate for IS, MIS, PD-IS and PD-MIS; CV, PDCV,
+GPOMDP and REINFORCE reduced to one unbiased scalar baseline per step, without the mixture control variates.
 """
 
 from collections.abc import Callable
@@ -40,6 +47,15 @@ from sb3_mistransfer.estimators.returns import (
     per_decision_return,
     trajectory_return,
 )
+from sb3_mistransfer.estimators.surrogates import (
+    BaselineFit,
+    per_decision_coefficients,
+    scalar_baselines,
+    trajectory_coefficients,
+)
+
+#: The dense form holds ``(n, T, d)`` cumulative scores: affordable for ``d`` up to this (400 MB at 400 000 steps).
+DENSE_SCORE_MAX_COORDINATES = 128
 
 
 @dataclass(frozen=True)
@@ -51,12 +67,21 @@ class EstimatorSettings:
     :param cv_fit: control-variate coefficient fit
     :param cv_folds: cross-fitting folds
     :param baseline: GPOMDP/REINFORCE baseline mode
+    :param dense_scores: force the dense (True) or the surrogate (False) form; None: dense up to
+        :data:`DENSE_SCORE_MAX_COORDINATES` gradient coordinates
     """
 
     name: str
     cv_fit: CVFit = "crossfit"
     cv_folds: int = 5
     baseline: BaselineMode = "loo"
+    dense_scores: bool | None = None
+
+    def dense(self, family: PolicyDensity) -> bool:
+        """:return: whether the estimator holds the cumulative scores of ``family`` (else the surrogate form)"""
+        if self.dense_scores is not None:
+            return bool(self.dense_scores)
+        return family.n_gradient <= DENSE_SCORE_MAX_COORDINATES
 
     @property
     def transfer(self) -> bool:
@@ -104,6 +129,21 @@ class EstimationData:
     def returns(self) -> np.ndarray:
         return self.discounted.sum(axis=1)
 
+    @property
+    def mask(self) -> np.ndarray:
+        return self.buffer.mask[self.rows]
+
+    @property
+    def on_policy_groups(self) -> tuple[np.ndarray, np.ndarray]:
+        """One component holding every row (the on-policy estimators' data)."""
+        return np.zeros(self.rows.stop - self.rows.start, dtype=np.int64), np.ones(1)
+
+    def surrogate(self, coefficients: np.ndarray) -> np.ndarray:
+        """:return: ``sum_{i,t} c_{i,t} grad log pi(a_{i,t} | s_{i,t})`` of ``(n, T)`` coefficients (valid steps)"""
+        mask = self.mask
+        obs, actions = self.buffer.observations[self.rows][mask], self.buffer.actions[self.rows][mask]
+        return self.family.surrogate_gradient(self.theta, obs, actions, coefficients[mask])
+
     @cached_property
     def control_variates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Mixture control variates ``(n, T, K)``, group and component proportions, component of each row."""
@@ -135,16 +175,49 @@ def _pdcv_return(data: EstimationData) -> ReturnEstimate:
     return pdcv_return(data.weights, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options())
 
 
+def _transfer_fit(data: EstimationData) -> BaselineFit:
+    return "insample" if data.settings.cv_fit == "insample" else "crossfit"
+
+
+def _trajectory_coefficients(data: EstimationData) -> np.ndarray:
+    w = data.weights[:, -1]
+    return trajectory_coefficients(w, data.returns, data.mask, np.zeros_like(w), np.full(w.shape, 1.0 / w.shape[0]))
+
+
+def _per_decision_coefficients(data: EstimationData) -> np.ndarray:
+    n = data.weights.shape[0]
+    return per_decision_coefficients(
+        data.weights, data.discounted, data.mask, np.zeros_like(data.weights), np.full(n, 1.0 / n)
+    )
+
+
+def _reduced_trajectory(data: EstimationData, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
+    w = data.weights[:, -1]
+    baselines, factors = scalar_baselines(data.returns[:, None], w[:, None], component, alpha, fit, data.settings.cv_folds)
+    return trajectory_coefficients(w, data.returns, data.mask, baselines[:, 0], factors)
+
+
+def _reduced_per_decision(data: EstimationData, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
+    baselines, factors = scalar_baselines(data.discounted, data.weights, component, alpha, fit, data.settings.cv_folds)
+    return per_decision_coefficients(data.weights, data.discounted, data.mask, baselines, factors)
+
+
+def _transfer_groups(data: EstimationData) -> tuple[np.ndarray, np.ndarray]:
+    return data.buffer.component, data.buffer.component_sizes / len(data.buffer)
+
+
 @dataclass(frozen=True)
 class Estimator:
     """
     One row of the estimator table.
 
-    :param gradient: the gradient estimate from the data at a policy
+    :param gradient: the dense gradient estimate from the data at a policy
+    :param coefficients: the ``(n, T)`` per-step coefficients of the surrogate form
     :param expected_return: the estimate of J at that policy and its standard error
     """
 
     gradient: Callable[[EstimationData], np.ndarray]
+    coefficients: Callable[[EstimationData], np.ndarray]
     expected_return: Callable[[EstimationData], ReturnEstimate]
 
 
@@ -153,19 +226,26 @@ class Estimator:
 ESTIMATOR_TABLE: dict[str, Estimator] = {
     "IS": Estimator(
         lambda d: trajectory_gradient(d.weights[:, -1], d.scores[:, -1], d.returns),
+        _trajectory_coefficients,
         lambda d: trajectory_return(d.weights[:, -1], d.returns),
     ),
     "PD-IS": Estimator(
         lambda d: per_decision_gradient(d.weights, d.scores, d.discounted),
+        _per_decision_coefficients,
         lambda d: per_decision_return(d.weights, d.discounted),
     ),
-    "CV": Estimator(_cv_gradient, _cv_return),
-    "PDCV": Estimator(_pdcv_gradient, _pdcv_return),
+    "CV": Estimator(_cv_gradient, lambda d: _reduced_trajectory(d, *_transfer_groups(d), _transfer_fit(d)), _cv_return),
+    "PDCV": Estimator(
+        _pdcv_gradient, lambda d: _reduced_per_decision(d, *_transfer_groups(d), _transfer_fit(d)), _pdcv_return
+    ),
     "GPOMDP": Estimator(
-        lambda d: gpomdp_gradient(d.scores, d.discounted, d.settings.baseline), lambda d: on_policy_return(d.returns)
+        lambda d: gpomdp_gradient(d.scores, d.discounted, d.settings.baseline),
+        lambda d: _reduced_per_decision(d, *d.on_policy_groups, d.settings.baseline),
+        lambda d: on_policy_return(d.returns),
     ),
     "REINFORCE": Estimator(
         lambda d: reinforce_gradient(d.scores[:, -1], d.returns, d.settings.baseline),
+        lambda d: _reduced_trajectory(d, *d.on_policy_groups, d.settings.baseline),
         lambda d: on_policy_return(d.returns),
     ),
 }
@@ -229,9 +309,13 @@ def estimate_gradient(
 ) -> np.ndarray:
     """
     :param weights: the output of :func:`importance_weights` at ``theta``
-    :return: the estimator's gradient of the expected return at ``theta``
+    :return: the estimator's gradient of the expected return at ``theta`` (dense or surrogate form, see
+        :meth:`EstimatorSettings.dense`)
     """
-    return ESTIMATOR_TABLE[settings.name].gradient(EstimationData(settings, buffer, weights, family, theta))
+    estimator, data = ESTIMATOR_TABLE[settings.name], EstimationData(settings, buffer, weights, family, theta)
+    if settings.dense(family):
+        return estimator.gradient(data)
+    return data.surrogate(estimator.coefficients(data))
 
 
 def estimate_return(

@@ -31,6 +31,7 @@ from sb3_mistransfer.common.seeding import (
     generator_state,
     restore_env_streams,
 )
+from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS, task_weight_statistics
 from sb3_mistransfer.mis_gpomdp.config import (
@@ -61,7 +62,7 @@ from sb3_mistransfer.mis_gpomdp.target import (
 )
 from sb3_mistransfer.mis_gpomdp.task_models import ModelChoice, build_task_models
 from sb3_mistransfer.models import ModelEstimator
-from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter, TransitionModel
+from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter
 from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood, PseudoLikelihoodStd
 
 SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
@@ -132,6 +133,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
     :param cv_groups: mixture control variates per "task" (source tasks, past target batches, current batch),
         per "component" (the paper's literal choice, one per batch) or "none" (only the baseline column)
     :param baseline: optimal-baseline fit of GPOMDP/REINFORCE: "loo" (leave-one-out, unbiased), "insample", "none"
+    :param dense_scores: hold the cumulative scores ``(n, T, d)`` and fit baselines and control variates per
+        coordinate (True), or use the surrogate form (False: one vector-Jacobian product; IS/MIS/PD-IS/PD-MIS exact,
+        CV/PDCV/GPOMDP/REINFORCE reduced to one scalar baseline per step without mixture control variates).
+        ``None``: dense up to 128 gradient coordinates (every linear policy of the shipped envs), surrogate beyond
+        (a 64x64 MLP has thousands)
     :param max_trajectories: keep at most this many trajectories (``None``: keep everything, as the paper). After
         each added batch, whole components are evicted: past target batches oldest first, then source components
         in the order they were given; the current batch is always kept. The rule never looks at returns or
@@ -187,6 +193,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         cv_folds: int = 5,
         cv_groups: str = "task",
         baseline: str = "loo",
+        dense_scores: bool | None = None,
         max_trajectories: int | None = None,
         max_components: int | None = None,
         offline_steps: OfflineSteps = 1,
@@ -249,6 +256,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.cv_folds = cv_folds
         self.cv_groups = cv_groups
         self.baseline = baseline
+        self.dense_scores = dense_scores
         self.max_trajectories = max_trajectories
         self.max_components = max_components
         self.offline_steps = offline_steps
@@ -263,7 +271,13 @@ class MISGPOMDP(OnPolicyAlgorithm):
     @property
     def estimator_settings(self) -> EstimatorSettings:
         """The estimator and its options, as the pure estimation functions take them."""
-        return EstimatorSettings(self.estimator, self.cv_fit, self.cv_folds, self.baseline)  # type: ignore[arg-type]
+        return EstimatorSettings(
+            self.estimator,
+            self.cv_fit,  # type: ignore[arg-type]
+            self.cv_folds,
+            self.baseline,  # type: ignore[arg-type]
+            self.dense_scores,
+        )
 
     @property
     def is_transfer(self) -> bool:

@@ -13,8 +13,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
 from sb3_mistransfer.common.tasks import task_parameters, warn_unknown_task
 from sb3_mistransfer.common.trajectory_storage import RewardFn
+from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.dataset import task_key
-from sb3_mistransfer.models.base import TransitionModel
 
 #: horizon of an env without any episode limit (it is wrapped in ``TimeLimit(env, DEFAULT_HORIZON)``, with a warning)
 DEFAULT_HORIZON = 1000

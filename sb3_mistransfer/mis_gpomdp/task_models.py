@@ -11,10 +11,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from sb3_mistransfer.common.tasks import describe_task
+from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.mis_gpomdp.target import TargetTask
 from sb3_mistransfer.models import CancellingModelEstimator, ModelEstimator, make_model_estimator, make_task_model
-from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter, TransitionModel
+from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter
 from sb3_mistransfer.models.ideal import ideal_unavailable_message
 from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood, PseudoLikelihoodStd, density_of, is_deterministic
 from sb3_mistransfer.models.source_models import fit_source_models, source_model_settings, task_transitions_of

@@ -1,13 +1,15 @@
-"""Interfaces of transition models and target-model estimators."""
+"""Target-model estimators and what they know of the target task (the transition-model protocol itself is in
+:mod:`sb3_mistransfer.common.transitions`)."""
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
 
+from sb3_mistransfer.common.transitions import ActionInputs, SamplingModel, TerminalFn, TransitionModel
 from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood
 
 if TYPE_CHECKING:
@@ -15,24 +17,8 @@ if TYPE_CHECKING:
     from sb3_mistransfer.common.distributions import PolicyDensity
 
 
-@runtime_checkable
-class TransitionModel(Protocol):
-    """A task's transition density, batched over the first axis (float64); actions are unclipped."""
-
-    def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray: ...
-
-
-@runtime_checkable
-class SamplingModel(TransitionModel, Protocol):
-    """A transition model that can also draw next states (needed to simulate trajectories)."""
-
-    def sample(self, obs: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
-
-
 #: ``() -> (density family, flat mean parameters)`` of the learner's current policy
 PolicyGetter = Callable[[], tuple["PolicyDensity", np.ndarray]]
-#: ``is_terminal(next_obs) -> (N,) bool`` of an env family
-TerminalFn = Callable[[np.ndarray], np.ndarray]
 #: ``() -> {task key: (env id, task, transition model)}`` of the source tasks in the learner's data
 SourceTasksGetter = Callable[[], dict[str, tuple[str, dict[str, Any], TransitionModel]]]
 
@@ -45,7 +31,8 @@ class ModelContext:
     :param env_id: target env id
     :param task: target task parameters (env id + ``gym.make`` kwargs identity)
     :param observation_space: flat Box observation space
-    :param action_space: Box action space (the dynamics see actions clipped to it)
+    :param action_space: Box action space (the dynamics see actions clipped to it) or Discrete one (actions are
+        stored as indices)
     :param horizon: episode horizon T
     :param gamma: discount factor
     :param rng: the estimator's own random stream (simulations, sub-sampling); never shared with another consumer
@@ -68,7 +55,7 @@ class ModelContext:
     env_id: str
     task: Mapping[str, Any]
     observation_space: spaces.Box
-    action_space: spaces.Box
+    action_space: spaces.Box | spaces.Discrete
     horizon: int
     gamma: float
     rng: np.random.Generator
@@ -86,7 +73,13 @@ class ModelContext:
 
     @property
     def action_dim(self) -> int:
-        return int(np.prod(self.action_space.shape))
+        """Width of a stored action (1 for a ``Discrete`` index)."""
+        return 1 if isinstance(self.action_space, spaces.Discrete) else int(np.prod(self.action_space.shape))
+
+    @property
+    def action_inputs(self) -> ActionInputs:
+        """How a regression model sees a stored action (clipped, or one-hot)."""
+        return ActionInputs(self.action_space)
 
 
 class ModelEstimator(ABC):
@@ -131,3 +124,14 @@ class ModelEstimator(ABC):
     def config(self) -> dict[str, Any]:
         """:return: the estimator's constructor arguments (JSON-able where possible), for messages and checks."""
         return {}
+
+
+__all__ = [
+    "ModelContext",
+    "ModelEstimator",
+    "PolicyGetter",
+    "SamplingModel",
+    "SourceTasksGetter",
+    "TerminalFn",
+    "TransitionModel",
+]

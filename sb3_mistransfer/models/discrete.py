@@ -26,7 +26,8 @@ import numpy as np
 from scipy.special import logsumexp
 
 from sb3_mistransfer.common.tasks import describe_task
-from sb3_mistransfer.models.base import ModelContext, ModelEstimator, TransitionModel
+from sb3_mistransfer.common.transitions import TransitionModel
+from sb3_mistransfer.models.base import ModelContext, ModelEstimator
 from sb3_mistransfer.models.pseudo_likelihood import density_of, is_deterministic
 from sb3_mistransfer.models.simulation import (
     Behaviour,

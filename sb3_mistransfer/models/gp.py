@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sb3_mistransfer.common.transitions import ActionInputs
 from sb3_mistransfer.models.base import ModelContext, ModelEstimator
 from sb3_mistransfer.models.gaussian_process import GaussianProcess, KernelParameters
 from sb3_mistransfer.models.likelihoods import LIKELIHOODS, Likelihood, make_likelihood
@@ -91,7 +92,7 @@ class GPSettings:
         :return: the noise family bound to the context's spaces and stochastic coordinates
         """
         scales = np.atleast_1d(np.asarray(self.lengthscales, dtype=np.float64))
-        n_inputs = context.obs_dim + context.action_dim
+        n_inputs = context.obs_dim + context.action_inputs.width
         if scales.size not in (1, n_inputs):
             raise ValueError(
                 f"lengthscales has {scales.size} values but the GP inputs (observation, action) have {n_inputs} dimensions"
@@ -124,28 +125,24 @@ class GPTransitionModel:
     """
     An estimated transition model: GP posterior means of the modelled variables under a noise family.
 
-    Inputs are ``(s, clip(a))`` with the action space's bounds (what the dynamics saw). Outputs ``0..k-1`` are
-    the modelled variables, the others the deterministic coordinates' change (used by :meth:`sample` only).
+    Inputs are ``(s, clip(a))`` with the action space's bounds (what the dynamics saw), or ``(s, one-hot(a))`` for
+    a ``Discrete`` space. Outputs ``0..k-1`` are the modelled variables, the others the deterministic coordinates'
+    change (used by :meth:`sample` only).
 
     :param gp: fitted GP, or ``None`` for the prior (mean zero: the state persists under the Gaussian family)
     :param likelihood: the noise family with fitted (or fixed) noise parameters (owned by this model)
-    :param action_low: lower action bounds
-    :param action_high: upper action bounds
+    :param action_inputs: how the model sees a stored action
     """
 
-    def __init__(
-        self, gp: GaussianProcess | None, likelihood: Likelihood, action_low: np.ndarray, action_high: np.ndarray
-    ) -> None:
+    def __init__(self, gp: GaussianProcess | None, likelihood: Likelihood, action_inputs: ActionInputs) -> None:
         self.gp = gp
         self.likelihood = likelihood
-        self.action_low = np.asarray(action_low, dtype=np.float64).reshape(-1)
-        self.action_high = np.asarray(action_high, dtype=np.float64).reshape(-1)
+        self.action_inputs = action_inputs
 
     def inputs(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """``(N, obs_dim + action_dim)`` regression inputs."""
+        """``(N, obs_dim + action inputs)`` regression inputs."""
         obs = np.asarray(obs, dtype=np.float64).reshape(len(obs), -1)
-        actions = np.asarray(actions, dtype=np.float64).reshape(len(actions), -1)
-        return np.concatenate([obs, np.clip(actions, self.action_low, self.action_high)], axis=1)
+        return np.concatenate([obs, self.action_inputs(actions)], axis=1)
 
     def predict_targets(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(N, k)`` predicted means of the modelled variables."""
@@ -186,7 +183,7 @@ def prior_model(settings: GPSettings, likelihood: Likelihood, context: ModelCont
     prior = likelihood.copy()
     if not prior.noise_is_fixed:
         prior.noise_std = np.full(prior.n_modelled, float(settings.rho))
-    return GPTransitionModel(None, prior, context.action_space.low, context.action_space.high)
+    return GPTransitionModel(None, prior, context.action_inputs)
 
 
 def fit_gp_model(
@@ -214,7 +211,7 @@ def fit_gp_model(
     :return: the fitted model
     """
     likelihood = likelihood.copy()
-    model = GPTransitionModel(None, likelihood, context.action_space.low, context.action_space.high)
+    model = GPTransitionModel(None, likelihood, context.action_inputs)
     x = model.inputs(obs, actions)
     y = likelihood.targets(obs, actions, next_obs)
     outputs = np.concatenate([y, likelihood.auxiliary_targets(obs, next_obs)], axis=1)
@@ -239,7 +236,7 @@ def fit_kernel(
     context: ModelContext,
 ) -> list[KernelParameters]:
     """:return: kernel hyper-parameters per output maximising the marginal likelihood of these transitions."""
-    model = GPTransitionModel(None, likelihood, context.action_space.low, context.action_space.high)
+    model = GPTransitionModel(None, likelihood, context.action_inputs)
     outputs = np.concatenate([likelihood.targets(obs, actions, next_obs), likelihood.auxiliary_targets(obs, next_obs)], axis=1)
     fixed: list[float | None] = [None] * outputs.shape[1]
     if likelihood.noise_is_fixed and likelihood.name == "gaussian":

@@ -5,7 +5,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from sb3_mistransfer.models.base import TransitionModel
+from sb3_mistransfer.common.transitions import TransitionModel
 
 
 def make_task_model(env_id: str, task: Mapping[str, Any]) -> TransitionModel:

@@ -32,7 +32,7 @@ import numpy as np
 from gymnasium import spaces
 from scipy.special import log_ndtr
 
-from sb3_mistransfer.models.base import TransitionModel
+from sb3_mistransfer.common.transitions import TransitionModel, action_bounds
 from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood
 
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
@@ -67,20 +67,19 @@ class Likelihood(ABC):
     def bind(
         self,
         observation_space: spaces.Box,
-        action_space: spaces.Box,
+        action_space: spaces.Box | spaces.Discrete,
         stochastic_coordinates: tuple[int, ...] | None,
         pseudo_likelihood: PseudoLikelihood | None = None,
     ) -> None:
         """
         :param observation_space: the env family's flat Box observation space
-        :param action_space: its Box action space (the dynamics see actions clipped to it)
+        :param action_space: its action space (the dynamics see Box actions clipped to it; Discrete indices as they are)
         :param stochastic_coordinates: indices carrying the noise (``None``: all)
         :param pseudo_likelihood: the run's setting for (near-)deterministic transitions (``None``: off)
         """
         self.pseudo_likelihood = pseudo_likelihood
         self.obs_dim = int(np.prod(observation_space.shape))
-        self.action_low = np.asarray(action_space.low, dtype=np.float64).reshape(-1)
-        self.action_high = np.asarray(action_space.high, dtype=np.float64).reshape(-1)
+        self.action_low, self.action_high = action_bounds(action_space)
         self.low = np.asarray(observation_space.low, dtype=np.float64).reshape(-1)
         self.high = np.asarray(observation_space.high, dtype=np.float64).reshape(-1)
         coordinates = tuple(range(self.obs_dim)) if stochastic_coordinates is None else tuple(stochastic_coordinates)

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.linalg
 
 from sb3_mistransfer.common.threads import single_threaded_blas
-from sb3_mistransfer.models.base import TransitionModel
+from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.models.gaussian_process import KernelParameters, squared_exponential
 from sb3_mistransfer.models.gp import GPModelEstimator, GPTransitionModel, random_subset
 from sb3_mistransfer.models.likelihoods import Likelihood
@@ -115,7 +115,7 @@ class KernelExpansionModel(GPTransitionModel):
     def __init__(
         self, points: np.ndarray, coefficients: np.ndarray, kernels: list[KernelParameters], plugin: GPTransitionModel
     ) -> None:
-        super().__init__(plugin.gp, plugin.likelihood.copy(), plugin.action_low, plugin.action_high)
+        super().__init__(plugin.gp, plugin.likelihood.copy(), plugin.action_inputs)
         self.points = points
         self.coefficients = coefficients
         self.kernels = kernels

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sb3_mistransfer.common.distributions import PolicyDensity
-from sb3_mistransfer.models.base import TerminalFn, TransitionModel
+from sb3_mistransfer.common.transitions import TerminalFn, TransitionModel
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
@@ -104,7 +104,8 @@ def simulate(
         row_index = np.flatnonzero(np.isin(rows, members))
         if row_index.size == 0:
             continue
-        plans.append((family, row_index, np.stack([behaviours[b].params for b in rows[row_index]])))
+        member_params = np.stack([behaviours[b].params for b in members])
+        plans.append((family, row_index, member_params, np.searchsorted(members, rows[row_index])))
     obs = np.zeros((n, horizon, obs_dim))
     actions = np.zeros((n, horizon, action_dim))
     next_obs = np.zeros((n, horizon, obs_dim))
@@ -113,8 +114,8 @@ def simulate(
     alive = np.ones(n, dtype=bool)
     for t in range(horizon):
         step_actions = np.empty((n, action_dim))
-        for family, row_index, thetas in plans:
-            step_actions[row_index] = family.sample_per_row(thetas, state[row_index], rng)
+        for family, row_index, member_params, member_index in plans:
+            step_actions[row_index] = family.sample_per_row(member_params, member_index, state[row_index], rng)
         nxt = np.asarray(sample_next(state, step_actions, rng), dtype=np.float64)
         obs[:, t], actions[:, t], next_obs[:, t], mask[:, t] = state, step_actions, nxt, alive
         if is_terminal is not None:

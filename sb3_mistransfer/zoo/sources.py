@@ -48,7 +48,7 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import __version__
-from sb3_mistransfer.common.distributions import density_family
+from sb3_mistransfer.common.distributions import density_for_spaces
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.dataset import FORMAT_VERSION, TrajectoryDataset, collect_dataset
 
@@ -72,7 +72,7 @@ SPEC_KEYS: dict[str, str] = {
     "cache_dir": f"cache folder (default: ${CACHE_ENV_VAR}, else $XDG_CACHE_HOME or ~/.cache, /sb3_mistransfer/sources)",
 }
 #: LinearPolicy kwargs that change the behaviour density (the others only matter to the learner)
-DENSITY_KEYS = ("features", "degree", "scale", "bias", "log_std_init")
+DENSITY_KEYS = ("features", "degree", "scale", "bias", "log_std_init", "net_arch", "activation_fn")
 
 
 class SourcesSpecError(ValueError):
@@ -395,10 +395,12 @@ def plan_inline(
         env.close()
     assert first is not None
     obs_space, action_space = first
-    if not isinstance(obs_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
-        raise SourcesSpecError(f"{where}.env_id: {source_env} must have Box observation and action spaces")
+    if not isinstance(obs_space, gym.spaces.Box) or not isinstance(action_space, (gym.spaces.Box, gym.spaces.Discrete)):
+        raise SourcesSpecError(
+            f"{where}.env_id: {source_env} must have a Box observation space and a Box or Discrete action space"
+        )
     try:
-        family = density_family(policy, behaviour_kwargs, int(np.prod(obs_space.shape)), int(np.prod(action_space.shape)))
+        family = density_for_spaces(policy, behaviour_kwargs, obs_space, action_space)
     except (TypeError, ValueError) as error:
         name = f"{where}.policy" if "policy class" in str(error) or "no known density" in str(error) else kwargs_where
         raise SourcesSpecError(f"{name}: {error}") from error

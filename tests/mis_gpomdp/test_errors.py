@@ -139,8 +139,8 @@ def test_bad_configuration(kwargs: dict[str, Any], error: type[Exception], match
 
 
 def test_unknown_policy() -> None:
-    with pytest.raises(ValueError, match=r"unknown policy 'MlpPolicy'"):
-        MISGPOMDP("MlpPolicy", LQG)
+    with pytest.raises(ValueError, match=r"unknown policy 'CnnPolicy'; expected one of \['LinearPolicy', 'MlpPolicy'\]"):
+        MISGPOMDP("CnnPolicy", LQG)
 
 
 def test_no_environment() -> None:
@@ -231,12 +231,21 @@ def test_sources_file_that_is_not_a_dataset(tmp_path: Path, lqg_sources: Traject
 
 def test_sources_without_behaviour_parameters(tmp_path: Path, lqg_sources: TrajectoryDataset) -> None:
     arrays, metadata = raw_contents(lqg_sources.save(tmp_path / "good.npz"))
-    del metadata["components"][1]["policy_params"]
+    without = {k: v for k, v in arrays.items() if k != "policy_param_offsets"}
+    with pytest.raises(ValueError, match=r"missing policy_params arrays"):
+        MISGPOMDP(LQG, sources=save_raw(tmp_path / "no_offsets.npz", without, metadata))
+    offsets = arrays["policy_param_offsets"].copy()
+    offsets[2] = offsets[1]  # component 1 gets no parameters
+    with pytest.raises(ValueError, match=r"corrupt behaviour parameters"):
+        MISGPOMDP(LQG, sources=save_raw(tmp_path / "empty_theta.npz", {**arrays, "policy_param_offsets": offsets}, metadata))
+    # format 1 kept the parameters in the JSON records
+    old = {**metadata, "format_version": 1, "components": [c.to_json() for c in lqg_sources.components]}
+    del old["components"][1]["policy_params"]
     with pytest.raises(ValueError, match=r"component metadata lacks \['policy_params'\]"):
-        MISGPOMDP(LQG, sources=save_raw(tmp_path / "no_theta.npz", arrays, metadata))
-    metadata["components"][1]["policy_params"] = None
+        MISGPOMDP(LQG, sources=save_raw(tmp_path / "no_theta.npz", arrays, old))
+    old["components"][1]["policy_params"] = None
     with pytest.raises(ValueError, match=r"behaviour policy parameters"):
-        MISGPOMDP(LQG, sources=save_raw(tmp_path / "null_theta.npz", arrays, metadata))
+        MISGPOMDP(LQG, sources=save_raw(tmp_path / "null_theta.npz", arrays, old))
     with pytest.raises(ValueError, match=r"no behaviour policy parameters"):
         Component(env_id=LQG, task={}, policy="LinearPolicy", policy_kwargs={}, policy_params=None)  # type: ignore[arg-type]
 
@@ -253,16 +262,22 @@ def test_behaviour_parameters_of_the_wrong_size(tmp_path: Path, lqg_sources: Tra
         MISGPOMDP(LQG, sources=tampered)
     # ... and one written to disk by hand by the loader.
     arrays, metadata = raw_contents(lqg_sources.save(tmp_path / "good.npz"))
-    metadata["components"][0]["policy_params"] = [-0.1, 0.5]
+    params = np.concatenate([[-0.1, 0.5], arrays["policy_params"][1:]])
+    offsets = np.concatenate([[0], arrays["policy_param_offsets"][1:] + 1])
     with pytest.raises(ValueError, match=r"behaviour parameters have 2 entries"):
-        MISGPOMDP(LQG, sources=save_raw(tmp_path / "wrong.npz", arrays, metadata))
+        MISGPOMDP(
+            LQG,
+            sources=save_raw(
+                tmp_path / "wrong.npz", {**arrays, "policy_params": params, "policy_param_offsets": offsets}, metadata
+            ),
+        )
     with pytest.raises(ValueError, match=r"policy_params rows have 2 entries but LinearPolicy"):
         collect_dataset(LQG, tasks=[{}], policy_params=[[0.1, 0.2]], episodes_per_pair=1, seed=0)
 
 
 def test_behaviour_policy_without_a_known_density(lqg_sources: TrajectoryDataset) -> None:
-    unknown = dataclasses.replace(lqg_sources.components[0], policy="MlpPolicy")
-    with pytest.raises(ValueError, match=r"behaviour policy 'MlpPolicy' has no known density"):
+    unknown = dataclasses.replace(lqg_sources.components[0], policy="CnnPolicy")
+    with pytest.raises(ValueError, match=r"behaviour policy 'CnnPolicy' has no known density"):
         rebuild(lqg_sources, [unknown, *lqg_sources.components[1:]])
 
 
@@ -300,9 +315,9 @@ def test_non_finite_values_in_a_dataset(tmp_path: Path, lqg_sources: TrajectoryD
     with pytest.raises(ValueError, match=rf"{key} contain non-finite values \(first in trajectory 1\)"):
         rebuild(lqg_sources, **{key: arrays[key]})
     # written by hand, then loaded as sources
-    _, metadata = raw_contents(lqg_sources.save(tmp_path / "good.npz"))
+    good, metadata = raw_contents(lqg_sources.save(tmp_path / "good.npz"))
     with pytest.raises(ValueError, match=rf"{key} contain non-finite values"):
-        MISGPOMDP(LQG, sources=save_raw(tmp_path / "bad.npz", arrays, metadata))
+        MISGPOMDP(LQG, sources=save_raw(tmp_path / "bad.npz", {**good, **arrays}, metadata))
     # changed in place after validation: the buffer checks again
     tampered = lqg_sources.copy()
     getattr(tampered, key)[1, 3] = value

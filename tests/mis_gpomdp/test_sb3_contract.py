@@ -600,17 +600,27 @@ def test_set_env_other_task_rebuilds_with_everything_as_sources(lqg_sources: Tra
 # -- policy-only save / load ----------------------------------------------------------------------------------------
 
 POLICY_KWARGS = {
-    "identity": {},
-    "polynomial": {"features": "polynomial", "degree": 3, "scale": 20.0, "bias": True},
-    "learn_log_std": {"learn_log_std": True, "log_std_init": -0.5},
-    "theta_init": {"theta_init": [-0.4]},
+    "LinearPolicy": {
+        "identity": {},
+        "polynomial": {"features": "polynomial", "degree": 3, "scale": 20.0, "bias": True},
+        "learn_log_std": {"learn_log_std": True, "log_std_init": -0.5},
+        "theta_init": {"theta_init": [-0.4]},
+    },
+    "MlpPolicy": {
+        "default": {},
+        "relu": {"net_arch": [8, 4], "activation_fn": "relu", "ortho_init": False},
+        "learn_log_std": {"net_arch": [8], "learn_log_std": True, "log_std_init": -0.5},
+    },
 }
 
 
-@pytest.mark.parametrize("alias", sorted(MISGPOMDP.policy_aliases))
-@pytest.mark.parametrize("kwargs_id", sorted(POLICY_KWARGS))
+def test_every_policy_alias_is_round_tripped() -> None:
+    assert set(POLICY_KWARGS) == set(MISGPOMDP.policy_aliases)
+
+
+@pytest.mark.parametrize(("alias", "kwargs_id"), [(alias, k) for alias in sorted(POLICY_KWARGS) for k in POLICY_KWARGS[alias]])
 def test_policy_only_save_load(tmp_path: Path, alias: str, kwargs_id: str) -> None:
-    policy_kwargs = POLICY_KWARGS[kwargs_id]
+    policy_kwargs = POLICY_KWARGS[alias][kwargs_id]
     model = MISGPOMDP(alias, LQG, estimator="GPOMDP", policy_kwargs=dict(policy_kwargs), seed=0)
     policy = model.policy
     n_params = policy.get_params().shape[0]

@@ -14,10 +14,12 @@ from zoo_testing import CONFIG_DIR, ZooRun, run_all, run_folder
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset
 
 LQG, CARTPOLE, MINIGOLF = "mistransfer/LQG1D-v0", "mistransfer/ContinuousCartPole-v0", "mistransfer/Minigolf-v0"
+DISCRETE = "mistransfer/DiscreteCartPole-v0"
+MLP = ["policy:'MlpPolicy'", "policy_kwargs:dict(net_arch=[16, 16])"]
 SMALL_SOURCES = ["sources.n_tasks:2", "sources.episodes_per_pair:2"]
 CARTPOLE_GAINS = "sources.policy_params:[[0.05, 0.25, 1.5, 0.5], [0.1, 0.5, 3.0, 1.0]]"
 LQG_EVAL = ["--eval-freq", "100", "--n-eval-envs", "2", "--eval-episodes", "2"]
-#: name -> (algo, env, steps, extra flags); every run also gets --num-threads 1 and -f logs unless it sets -f
+#: name -> (algo, env, steps, extra flags); every run also gets --num-threads 1 and -f logs (RUN_FOLDERS: another)
 TRAIN_RUNS: dict[str, tuple[str, str, int, list[str]]] = {
     # two batches of at most ess_min = 20 episodes of 20 steps: at least two updates whatever the sources' ESS
     "mis_gpomdp-lqg": ("mis_gpomdp", LQG, 800, ["--seed", "3", *LQG_EVAL, "-tb", "tb", "-params", *SMALL_SOURCES]),
@@ -40,9 +42,44 @@ TRAIN_RUNS: dict[str, tuple[str, str, int, list[str]]] = {
         ["--seed", "5", "--eval-freq", "-1", "-params", "batch_episodes:4", "learning_rate:2e-5"],
     ),
     "gpomdp-cartpole": ("gpomdp", CARTPOLE, 600, ["--seed", "0", "--eval-freq", "-1"]),
+    "mis_gpomdp-discrete": (
+        "mis_gpomdp",
+        DISCRETE,
+        1200,
+        [
+            "--seed",
+            "0",
+            "--eval-freq",
+            "-1",
+            "-params",
+            *SMALL_SOURCES,
+            "sources.policy_params:[[0, 0, 0, 0, 0.1, 0.5, 3.0, 1.0]]",
+        ],
+    ),
+    # an MLP policy reusing its own batches (PD-MIS without sources) and the GPOMDP baseline with it
+    "mis_gpomdp-mlp": ("mis_gpomdp", CARTPOLE, 1200, ["--seed", "0", "--eval-freq", "-1", "-params", *MLP, "sources:None"]),
+    "gpomdp-discrete-mlp": ("gpomdp", DISCRETE, 600, ["--seed", "0", "--eval-freq", "-1", "-params", *MLP]),
     "gpomdp-minigolf": ("gpomdp", MINIGOLF, 300, ["--seed", "0", "--eval-freq", "-1"]),
 }
-EXPECTED_ESTIMATOR = {"mis_gpomdp-lqg": "PDCV", "mis_gpomdp-cartpole": "PD-MIS", "mis_gpomdp-minigolf": "PDCV"}
+EXPECTED_ESTIMATOR = {
+    "mis_gpomdp-lqg": "PDCV",
+    "mis_gpomdp-cartpole": "PD-MIS",
+    "mis_gpomdp-minigolf": "PDCV",
+    "mis_gpomdp-discrete": "PD-MIS",
+    "mis_gpomdp-mlp": "PD-MIS",
+}
+#: runs whose env has another run in "logs" get their own folder (run ids would depend on the order of the runs)
+RUN_FOLDERS = {"mis_gpomdp-mlp": "logs_mlp"}
+#: runs with an MLP policy (the others: LinearPolicy)
+MLP_RUNS = ("mis_gpomdp-mlp", "gpomdp-discrete-mlp")
+#: source components of each transfer run (tasks x behaviours)
+SOURCE_COMPONENTS = {
+    "mis_gpomdp-lqg": 2 * 8,
+    "mis_gpomdp-cartpole": 2 * 2,
+    "mis_gpomdp-minigolf": 2 * 10,
+    "mis_gpomdp-discrete": 2,
+    "mis_gpomdp-mlp": 0,
+}
 #: name -> (-params overrides of the LQG mis_gpomdp config, text the error message must contain)
 BROKEN_SOURCES: dict[str, tuple[list[str], str]] = {
     "unknown-key": (["sources.n_task:2"], "sources.n_task: unknown key (did you mean 'n_tasks'?)"),
@@ -80,7 +117,10 @@ def zoo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """
     work = tmp_path_factory.mktemp("zoo")
     cache = work / "cache"
-    trainings = {name: ("sb3_mistransfer.train", _train_args(*spec)) for name, spec in TRAIN_RUNS.items()}
+    trainings = {
+        name: ("sb3_mistransfer.train", _train_args(*spec, folder=RUN_FOLDERS.get(name, "logs")))
+        for name, spec in TRAIN_RUNS.items()
+    }
     broken = {
         f"broken-{name}": (
             "sb3_mistransfer.train",
@@ -127,8 +167,9 @@ def _run(zoo: dict[str, Any], name: str) -> ZooRun:
     return zoo["runs"][name].check()
 
 
-def _model(zoo: dict[str, Any], name: str, run_id: int = 1, folder: str = "logs") -> tuple[MISGPOMDP, Path]:
+def _model(zoo: dict[str, Any], name: str, run_id: int = 1, folder: str | None = None) -> tuple[MISGPOMDP, Path]:
     algo, env_id, _, _ = TRAIN_RUNS[name]
+    folder = folder or RUN_FOLDERS.get(name, "logs")
     path = run_folder(zoo["work"] / folder, algo, env_id, run_id)
     return MISGPOMDP.load(path / f"{env_id.replace('/', '-')}.zip"), path
 
@@ -143,7 +184,10 @@ def test_train_every_config(zoo: dict[str, Any], name: str) -> None:
     assert model.num_timesteps >= steps
     assert model._n_updates >= 2
     assert model.estimator == EXPECTED_ESTIMATOR.get(name, "GPOMDP")
-    if name != "gpomdp-minigolf":  # at theta_0 = 0 every minigolf episode scores -20: GPOMDP's gradient is 0 there
+    assert type(model.policy).__name__ == ("MlpPolicy" if name in MLP_RUNS else "LinearPolicy")
+    if name in MLP_RUNS:
+        assert model.policy.net_arch == [16, 16]
+    elif name != "gpomdp-minigolf":  # at theta_0 = 0 every minigolf episode scores -20: GPOMDP's gradient is 0 there
         theta0 = np.full_like(model.get_policy_params(), -0.1 if env_id == LQG else 0.0)
         assert not np.allclose(model.get_policy_params(), theta0)
     trajectories = path / "trajectories.npz"
@@ -151,7 +195,7 @@ def test_train_every_config(zoo: dict[str, Any], name: str) -> None:
         dataset = TrajectoryDataset.load(trajectories)
         origins = [c.origin for c in dataset.components]
         assert origins.count("target") == model._n_updates
-        assert origins.count("source") == 2 * (2 if "cartpole" in name else 8 if "lqg" in name else 10)
+        assert origins.count("source") == SOURCE_COMPONENTS[name]
     else:
         assert not trajectories.exists()
 
@@ -223,7 +267,7 @@ def test_seed_reproducible_and_sources_cached(zoo: dict[str, Any]) -> None:
     second, _ = _model(zoo, "mis_gpomdp-lqg", folder="logs_repeat")
     np.testing.assert_array_equal(first.get_policy_params(), second.get_policy_params())
     cached = list((zoo["work"] / "cache").glob("*.npz"))
-    assert len(cached) == 3  # one per mis_gpomdp config
+    assert len(cached) == 4  # one per mis_gpomdp config with inline sources (lqg, cart-pole, minigolf, discrete)
     assert not list((zoo["work"] / "cache").glob(".*.tmp"))
 
 

@@ -87,7 +87,7 @@ BROKEN: dict[str, tuple[Any, str]] = {
     "zero-episodes": (small_spec(episodes_per_pair=0), "sources.episodes_per_pair: expected a positive integer"),
     "bool-episodes": (small_spec(episodes_per_pair=True), "sources.episodes_per_pair: expected a positive integer"),
     "bad-env-id": (small_spec(env_id="mistransfer/LQG-v0"), "sources.env_id: 'mistransfer/LQG-v0' is not a registered"),
-    "bad-policy": (small_spec(policy="MlpPolicy"), "sources.policy: behaviour policy 'MlpPolicy' has no known density"),
+    "bad-policy": (small_spec(policy="CnnPolicy"), "sources.policy: behaviour policy 'CnnPolicy' has no known density"),
     "bad-policy-kwargs": (small_spec(policy_kwargs="dict(features='poly')"), "sources.policy_kwargs: unknown features 'poly'"),
     "unparsable-policy-kwargs": (
         small_spec(policy_kwargs="dict(features=__import__('os'))"),

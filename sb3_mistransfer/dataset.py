@@ -13,7 +13,7 @@ import errno
 import json
 import os
 import zipfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ from sb3_mistransfer.common.distributions import (
 )
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.tasks import env_identity
+from sb3_mistransfer.common.transitions import env_actions
 
 FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
 #: 2: behaviour parameters are arrays (``policy_params``, ``policy_param_offsets``), not JSON lists; 1 still loads
@@ -755,12 +756,7 @@ def _run_episode(
     row: int,
 ) -> None:
     obs, _ = env.reset(seed=seed)
-    space = env.action_space
-    if isinstance(space, gym.spaces.Discrete):
-        env_action: Callable[[np.ndarray], Any] = lambda action: int(action[0])  # noqa: E731
-    else:
-        low, high = space.low, space.high  # type: ignore[attr-defined]
-        env_action = lambda action: np.clip(action.reshape(space.shape), low, high)  # noqa: E731
+    env_action = env_actions(env.action_space)
     sample = family.sampler(theta)
     terminated = truncated = False
     t = 0

@@ -4,7 +4,7 @@ buffer, the mixture cache and the estimators need of a task's dynamics, and how 
 """
 
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from gymnasium import spaces
@@ -41,6 +41,24 @@ def action_bounds(space: spaces.Space) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"action spaces must be Box or Discrete, got {space}")
 
 
+def env_actions(space: spaces.Space, batch: int | None = None) -> Callable[[np.ndarray], Any]:
+    """
+    What ``env.step`` takes for a sampled (stored, unclipped) action, resolved once per space.
+
+    :param space: the env's action space (``Box``: clipped to its bounds and given its shape; ``Discrete``: the index
+        as an integer)
+    :param batch: ``None``: one action ``(action_dim,)``; an integer ``n``: ``(n, action_dim)`` actions of a VecEnv
+    :return: the conversion
+    """
+    if isinstance(space, spaces.Discrete):
+        if batch is None:
+            return lambda action: int(np.asarray(action).reshape(-1)[0])
+        return lambda actions: np.asarray(actions).reshape(batch).astype(np.int64)
+    low, high = action_bounds(space)
+    shape = tuple(space.shape or ()) if batch is None else (batch, *(space.shape or ()))
+    return lambda actions: np.minimum(np.maximum(np.asarray(actions, dtype=np.float64), low), high).reshape(shape)
+
+
 class ActionInputs:
     """
     A stored action as a regression model sees it: clipped to a ``Box``'s bounds (what the dynamics saw), or the
@@ -65,4 +83,4 @@ class ActionInputs:
         return np.eye(self.n_actions)[indices]
 
 
-__all__ = ["ActionInputs", "SamplingModel", "TerminalFn", "TransitionModel", "action_bounds"]
+__all__ = ["ActionInputs", "SamplingModel", "TerminalFn", "TransitionModel", "action_bounds", "env_actions"]

@@ -77,8 +77,10 @@ def _variant_names(scenario: Scenario) -> list[str]:
             name: sorted({float(v.params["learning_rate"]) for v in learners if v.params.get("optimizer") == name})
             for name in ("sgd", "adam")
         }
-        sizes = " + ".join(f"{len(rates)} {name} step sizes" for name, rates in grids.items())
-        return [f"{len(groups)} estimators x ({sizes}), plus exact-gradient references ({len(scenario.variants)} variants)"]
+        sizes = " + ".join(f"{len(rates)} {name}" for name, rates in grids.items() if rates) + " step sizes"
+        sizes = f"({sizes})" if "+" in sizes else sizes
+        references = ", plus exact-gradient references" if len(learners) < len(scenario.variants) else ""
+        return [f"{len(groups)} estimators x {sizes}{references} ({len(scenario.variants)} variants)"]
     return [v.key for v in scenario.variants]
 
 

@@ -65,9 +65,9 @@ def unavailable_reason(scenario: Scenario, variant: Variant) -> str | None:
     from sb3_mistransfer.mis_gpomdp import MISGPOMDP
     from sb3_mistransfer.mis_gpomdp.config import validate_hyperparameters
 
-    kwargs = scenario.learner_params(variant)
+    policy, kwargs = scenario.learner(variant)
     try:
-        model = MISGPOMDP("LinearPolicy", None, _init_setup_model=False, **kwargs)
+        model = MISGPOMDP(policy, None, _init_setup_model=False, **kwargs)
         validate_hyperparameters(model)
     except (TypeError, ValueError) as error:
         if "not available" in str(error):

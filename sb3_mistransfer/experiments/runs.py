@@ -23,6 +23,7 @@ import numpy as np
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import __version__
 from sb3_mistransfer.common.distributions import PAPER_LOG_STD
+from sb3_mistransfer.common.transitions import env_actions
 from sb3_mistransfer.dataset import TrajectoryDataset
 from sb3_mistransfer.experiments.recording import IterationRecorder, PolicyMetrics
 from sb3_mistransfer.experiments.results import format_run_csv
@@ -122,16 +123,14 @@ def evaluation_return(env: gym.Env, model: MISGPOMDP, episodes: int, seed: np.ra
     env_seed, action_seed = seed.spawn(2)
     rng = np.random.default_rng(action_seed)
     resets = env_seed.generate_state(episodes)
-    low = np.asarray(env.action_space.low, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
-    high = np.asarray(env.action_space.high, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+    env_action = env_actions(env.action_space)
     total = 0.0
     for k in range(episodes):
         obs, _ = env.reset(seed=int(resets[k]))
         done = False
         while not done:
             action = sample(np.asarray(obs, dtype=np.float64).reshape(1, -1), rng)[0]
-            clipped = np.clip(action, low, high).reshape(env.action_space.shape)
-            obs, reward, terminated, truncated, _ = env.step(clipped)
+            obs, reward, terminated, truncated, _ = env.step(env_action(action))
             total += float(reward)
             done = bool(terminated or truncated)
     return total / episodes
@@ -291,12 +290,12 @@ def learner_rows(job: RunJob, scenario: Scenario, variant: Variant) -> tuple[lis
         cache_dir = None if job.cache_dir is None else Path(job.cache_dir)
         sources, cache = load_or_build(scenario.sources[variant.sources], source_seed, cache_dir)
         info["source_cache"] = Path(cache["path"]).name
-    params = scenario.learner_params(variant)
+    policy, params = scenario.learner(variant)
     env = gym.make(scenario.env_id, **target_kwargs(scenario, variant))
     recorder: IterationRecorder | None = None
     status, message = "ok", ""
     try:
-        model = MISGPOMDP("LinearPolicy", env, sources=sources, seed=learner_seed, **params)
+        model = MISGPOMDP(policy, env, sources=sources, seed=learner_seed, **params)
         buffer = model.trajectory_buffer
         assert buffer is not None
         n_source_tasks = len(buffer.task_keys) - 1 if model.is_transfer else 0

@@ -152,13 +152,21 @@ class Scenario:
         raise KeyError(f"scenario {self.name} has no variant {key!r}; variants: {[v.key for v in self.variants]}")
 
     def learner_params(self, variant: Variant) -> dict[str, Any]:
-        """:return: the variant's resolved MISGPOMDP keyword arguments (estimator included)."""
+        """
+        :return: the variant's resolved MISGPOMDP keyword arguments (estimator included; ``"policy"``, the policy
+            class name, when the scenario's learners are not ``LinearPolicy``: see :meth:`learner`)
+        """
         params = {**self.learner_defaults, **variant.params, "estimator": variant.estimator}
         if variant.estimator.upper() in NO_TRANSFER_ESTIMATORS:
             for name in ("n_min", "ess_min", "model_estimator", "model_estimator_kwargs", "source_models"):
                 params.pop(name, None)
             params["adaptive_batch"] = False
         return params
+
+    def learner(self, variant: Variant) -> tuple[str, dict[str, Any]]:
+        """:return: the variant's policy class name and its other MISGPOMDP keyword arguments"""
+        params = self.learner_params(variant)
+        return str(params.pop("policy", "LinearPolicy")), params
 
 
 # -- LQR (1-D LQG of Section 6.1 and Appendix D.1) -------------------------------------------------------------------
@@ -724,6 +732,100 @@ MINIGOLF_STEP_SIZES_SCENARIO = replace(
     seconds_per_seed=None,
 )
 
+#: the network of the MLP cart-pole sweep: SB3's architecture, narrower than its 64 x 64 default to keep the sweep
+#: affordable (1 249 coordinates: the estimators run in the surrogate form)
+CARTPOLE_MLP = {"net_arch": [32, 32]}
+CARTPOLE_MLP_STEP_SIZES = (1e-3, 3e-3, 1e-2)
+#: the GPOMDP learner whose iterates are the MLP behaviour policies (Adam: SGD steps do not suit a network)
+CARTPOLE_MLP_SOURCE_LEARNER = {"estimator": "GPOMDP", "batch_episodes": 10, "learning_rate": 3e-3, "optimizer": "adam"}
+
+
+def _policy_sweep(estimator: str, sources: str, n_min: int) -> tuple[tuple[str, str, str, str | None, dict[str, Any]], ...]:
+    prefix = estimator.lower()
+    return (
+        (f"{prefix}-ideal", f"{estimator}, ideal models", estimator, sources, {}),
+        ("pdcv-ideal", "PDCV, ideal models", "PDCV", sources, {}),
+        (f"{prefix}-sr", f"{estimator} sample reuse", estimator, None, {}),
+        ("gpomdp-10", "GPOMDP (batch 10)", "GPOMDP", None, {"batch_episodes": 10}),
+        (f"gpomdp-{n_min}", f"GPOMDP (batch {n_min})", "GPOMDP", None, {"batch_episodes": n_min}),
+    )
+
+
+CARTPOLE_MLP_SCENARIO = replace(
+    CARTPOLE_STEP_SIZES_SCENARIO,
+    name="cartpole-mlp-step-sizes",
+    title="Cart-pole with an MLP policy: transfer, sample reuse and GPOMDP at every step size",
+    figure="not in the paper (MLP policy)",
+    description=(
+        "The cart-pole setting of Fig. 2 (left) with exact densities and a Gaussian MLP policy (32 x 32, tanh, "
+        "sigma^2 = 0.1) instead of the linear one: 5 source tasks drawn per seed, behaviour policies = 10 iterates "
+        "of a GPOMDP learner with the same network on each (batch 10, Adam 3e-3), 10 episodes each; PD-MIS and PDCV "
+        "with these sources, PD-MIS without them (sample reuse) and both GPOMDP controls, at three Adam step sizes; "
+        "metric: the mean return of the final policy on 100 fresh episodes. With 1 249 coordinates the estimators "
+        "run in the surrogate form (PDCV and GPOMDP with a scalar baseline per step, see docs/mis_gpomdp.md)."
+    ),
+    learner_defaults={
+        **CARTPOLE_SCENARIO.learner_defaults,
+        "policy": "MlpPolicy",
+        "policy_kwargs": CARTPOLE_MLP,
+        "optimizer": "adam",
+    },
+    sources={
+        "gpomdp-iterates": GPOMDPIterates(
+            CARTPOLE_ENV,
+            CARTPOLE_RANGES,
+            n_tasks=5,
+            n_policies=10,
+            episodes_per_policy=10,
+            iterations=18,
+            learner=CARTPOLE_MLP_SOURCE_LEARNER,
+            policy_kwargs=CARTPOLE_MLP,
+            policy="MlpPolicy",
+        )
+    },
+    variants=_sweep(
+        _policy_sweep("PD-MIS", "gpomdp-iterates", CARTPOLE_N_MIN),
+        {"adam": CARTPOLE_MLP_STEP_SIZES},
+        "pd-mis-ideal@adam-3e-03",
+    ),
+    seeds=10,
+)
+
+DISCRETE_CARTPOLE_ENV = "mistransfer/DiscreteCartPole-v0"
+DISCRETE_STEP_SIZES = (3e-3, 1e-2, 3e-2, 1e-1)
+#: the GPOMDP learner whose iterates are the categorical behaviour policies
+DISCRETE_SOURCE_LEARNER = {"estimator": "GPOMDP", "batch_episodes": 10, "learning_rate": 3e-2, "optimizer": "adam"}
+DISCRETE_CARTPOLE_SCENARIO = replace(
+    CARTPOLE_STEP_SIZES_SCENARIO,
+    name="discrete-cartpole-step-sizes",
+    title="Discrete cart-pole (categorical policy): transfer, sample reuse and GPOMDP at every step size",
+    figure="not in the paper (discrete actions)",
+    description=(
+        "The cart-pole dynamics with a bang-bang force of +-10 N (Discrete(2), exact densities) and a linear "
+        "categorical policy softmax(Theta s) (8 parameters, theta_0 = 0); 5 source tasks m ~ U[0.8, 1.2], "
+        "l ~ U[0.3, 0.7] per seed, behaviour policies = 10 iterates of a GPOMDP learner on each (batch 10, Adam "
+        "3e-2), 10 episodes each; PD-MIS and PDCV with these sources, PD-MIS sample reuse and both GPOMDP controls, "
+        "at four Adam step sizes; metric: the mean return of the final policy on 100 fresh episodes."
+    ),
+    env_id=DISCRETE_CARTPOLE_ENV,
+    learner_defaults={**CARTPOLE_SCENARIO.learner_defaults, "optimizer": "adam"},
+    sources={
+        "gpomdp-iterates": GPOMDPIterates(
+            DISCRETE_CARTPOLE_ENV,
+            CARTPOLE_RANGES,
+            n_tasks=5,
+            n_policies=10,
+            episodes_per_policy=10,
+            iterations=18,
+            learner=DISCRETE_SOURCE_LEARNER,
+        )
+    },
+    variants=_sweep(
+        _policy_sweep("PD-MIS", "gpomdp-iterates", CARTPOLE_N_MIN), {"adam": DISCRETE_STEP_SIZES}, "pd-mis-ideal@adam-3e-02"
+    ),
+    seeds=10,
+)
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -737,6 +839,8 @@ SCENARIOS: dict[str, Scenario] = {
         CARTPOLE_STEP_SIZES_SCENARIO,
         MINIGOLF_SCENARIO,
         MINIGOLF_STEP_SIZES_SCENARIO,
+        CARTPOLE_MLP_SCENARIO,
+        DISCRETE_CARTPOLE_SCENARIO,
     )
 }
 

@@ -28,6 +28,7 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import __version__
+from sb3_mistransfer.common.distributions import NON_DENSITY_KEYS
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.dataset import FORMAT_VERSION, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.zoo.sources import default_cache_dir
@@ -191,6 +192,7 @@ class GPOMDPIterates(SourceRecipe):
     :param learner: MISGPOMDP kwargs of the GPOMDP learner (estimator, batch_episodes, learning_rate, optimizer)
     :param task_kwargs: fixed kwargs of every task
     :param policy_kwargs: policy kwargs of the learner and of the behaviour policies
+    :param policy: the learner's (and so the behaviour policies') class
     """
 
     env_id: str
@@ -202,6 +204,7 @@ class GPOMDPIterates(SourceRecipe):
     learner: Mapping[str, Any]
     task_kwargs: Mapping[str, Any] = field(default_factory=dict)
     policy_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    policy: str = "LinearPolicy"
 
     def __post_init__(self) -> None:
         if self.n_policies < 1 or self.iterations < self.n_policies - 1:
@@ -223,6 +226,8 @@ class GPOMDPIterates(SourceRecipe):
                 "iterations": self.iterations,
                 "learner": dict(self.learner),
                 "policy_kwargs": dict(self.policy_kwargs),
+                # only when not the default, so that the cache keys of linear recipes stay as they were
+                **({} if self.policy == "LinearPolicy" else {"policy": self.policy}),
             }
         )
 
@@ -240,7 +245,7 @@ class GPOMDPIterates(SourceRecipe):
         from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 
         model = MISGPOMDP(
-            "LinearPolicy", gym.make(self.env_id, **task), policy_kwargs=dict(self.policy_kwargs), seed=seed, **self.learner
+            self.policy, gym.make(self.env_id, **task), policy_kwargs=dict(self.policy_kwargs), seed=seed, **self.learner
         )
         tracker = ParameterTracker(max_iterations=self.iterations)
         batch = int(self.learner.get("batch_episodes", 10))
@@ -265,7 +270,8 @@ class GPOMDPIterates(SourceRecipe):
                     params,
                     self.episodes_per_policy,
                     seed=data_seed,
-                    policy_kwargs={k: v for k, v in self.policy_kwargs.items() if k != "theta_init"},
+                    policy=self.policy,
+                    policy_kwargs={k: v for k, v in self.policy_kwargs.items() if k not in NON_DENSITY_KEYS},
                 )
             )
         return datasets[0].merge(*datasets[1:])

@@ -75,7 +75,8 @@ def make_model(env: str, variant: str, seed: int, sources: TrajectoryDataset | N
     elif sources is None:
         sources = make_sources(env, variant, seed)
     target = gym.make(scenario.env_id, **target_kwargs(scenario, spec))
-    return MISGPOMDP("LinearPolicy", target, sources=sources, seed=run_seeds(seed)[1], **scenario.learner_params(spec))
+    policy, params = scenario.learner(spec)
+    return MISGPOMDP(policy, target, sources=sources, seed=run_seeds(seed)[1], **params)
 
 
 class EpisodeBudget(BaseCallback):

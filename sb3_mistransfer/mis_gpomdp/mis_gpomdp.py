@@ -31,7 +31,7 @@ from sb3_mistransfer.common.seeding import (
     generator_state,
     restore_env_streams,
 )
-from sb3_mistransfer.common.transitions import TransitionModel
+from sb3_mistransfer.common.transitions import TransitionModel, env_actions
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS, task_weight_statistics
 from sb3_mistransfer.mis_gpomdp.config import (
@@ -780,13 +780,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
 
     def _env_actions(self, n_envs: int) -> Callable[[np.ndarray], np.ndarray]:
         """:return: ``sampled actions (n_envs, action_dim) -> what the VecEnv steps with``, resolved once per batch"""
-        space = self.action_space
-        if isinstance(space, spaces.Discrete):
-            return lambda actions: actions.reshape(n_envs).astype(np.int64)
-        low = np.asarray(space.low, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
-        high = np.asarray(space.high, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
-        step_shape = (n_envs, *space.shape)  # type: ignore[misc]
-        return lambda actions: np.minimum(np.maximum(actions, low), high).reshape(step_shape)
+        return env_actions(self.action_space, n_envs)
 
     def _end_rollout_state(self, last_obs: Any, dones: Any) -> None:
         """Keep where the sub-envs stand after a batch (or a stopped one) for the next call."""

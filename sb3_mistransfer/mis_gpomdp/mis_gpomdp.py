@@ -24,13 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.distributions import declared_policy_features, with_declared_features
 from sb3_mistransfer.common.lean_vec_env import wrap_env
-from sb3_mistransfer.common.seeding import (
-    RunSeeds,
-    env_stream_states,
-    generator_from_state,
-    generator_state,
-    restore_env_streams,
-)
+from sb3_mistransfer.common.seeding import RunSeeds
 from sb3_mistransfer.common.transitions import TransitionModel, env_actions
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS, task_weight_statistics
@@ -53,6 +47,7 @@ from sb3_mistransfer.mis_gpomdp.estimation import (
 from sb3_mistransfer.mis_gpomdp.log_schedule import LogInterval, LogSchedule
 from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, OfflineSettings, OfflineSteps, OfflineTrace, offline_settings
 from sb3_mistransfer.mis_gpomdp.policies import DensityPolicy, LinearPolicy, MlpPolicy
+from sb3_mistransfer.mis_gpomdp.resume import restore_streams, stream_states
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
 from sb3_mistransfer.mis_gpomdp.target import (
     TargetTask,
@@ -317,7 +312,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             self._build_buffer(self._source_datasets())
         if saved_streams is not None:
             self._pending_streams = saved_streams
-            self._restore_streams()
+            restore_streams(self)
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """
@@ -363,67 +358,11 @@ class MISGPOMDP(OnPolicyAlgorithm):
         :param include: attributes to save that would be excluded (SB3)
         """
         self._saved_dataset_size = self.dataset_size()
-        self._saved_streams = self._stream_states()
+        self._saved_streams = stream_states(self)
         try:
             super().save(path, exclude, include)
         finally:
             del self._saved_streams
-
-    def _stream_states(self) -> dict[str, Any]:
-        """The JSON-able state of every random stream (the ones not restored yet after a ``load`` as they were saved)."""
-        pending = self._pending_streams or {}
-        states: dict[str, Any] = {
-            "policy": generator_state(self._action_rng),
-            "action_space": generator_state(self.action_space.np_random),
-            "model_estimator": pending.get("model_estimator"),
-            "envs": pending.get("envs"),
-            "envs_at_episode_start": pending.get("envs_at_episode_start"),
-            "mid_episode": pending.get("mid_episode"),
-        }
-        context = getattr(self.target_model_estimator, "context", None)
-        if context is not None and pending.get("model_estimator") is None:
-            states["model_estimator"] = generator_state(context.rng)
-        if self.env is not None and pending.get("envs") is None:
-            states["envs"] = env_stream_states(self.env)
-            # A sub-env that ended an episode at the end of the last batch already drew the next initial state
-            # (the VecEnv's automatic reset): a resumed run redraws it from the stream as it was before that reset.
-            states["envs_at_episode_start"] = getattr(self.env, "episode_start_streams", None)
-            states["mid_episode"] = None if self._mid_episode is None else self._mid_episode.tolist()
-        return states
-
-    def _restore_streams(self, reset_num_timesteps: bool | None = None) -> None:
-        """
-        Continue the saved streams (from ``load``): the action sampler, action space and model estimator at once,
-        the sub-envs at the next ``learn()`` (``reset_num_timesteps`` given), before the env's next reset.
-        """
-        pending = self._pending_streams
-        if pending is None:
-            return
-        if "policy" in pending:
-            self._action_rng = generator_from_state(pending.pop("policy"))
-            self.action_space.np_random.bit_generator.state = pending.pop("action_space")
-        context = getattr(self.target_model_estimator, "context", None)
-        if context is not None and pending.get("model_estimator") is not None:
-            # after the estimator's refit on the loaded data: later simulations continue the saved stream
-            context.rng.bit_generator.state = pending.pop("model_estimator")
-        if reset_num_timesteps is None or self.env is None:
-            return
-        self._pending_streams = None
-        mid_episode = pending.get("mid_episode")
-        states = pending.get("envs")
-        if not reset_num_timesteps and mid_episode is not None and not any(mid_episode):
-            # An uninterrupted run would go on from the observations of those automatic resets, without a reset.
-            states = pending.get("envs_at_episode_start")
-        if states is None or not restore_env_streams(self.env, states):
-            warnings.warn(
-                f"the random streams of the env ({type(self.env).__name__}) could not be restored from the saved "
-                "model (saved without an env, a different number of sub-envs, or a VecEnv that does not expose "
-                "them): the env is seeded afresh from the run's seed, and learning does not continue exactly as the "
-                "uninterrupted run would",
-                stacklevel=3,
-            )
-            if self.seed is not None:
-                self.env.seed(self._seeds.integer("envs"))
 
     @staticmethod
     def _wrap_env(env: GymEnv | str, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
@@ -915,7 +854,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        self._restore_streams(reset_num_timesteps)  # after a load: before the env's next reset
+        restore_streams(self, reset_num_timesteps)  # after a load: before the env's next reset
         previous_obs = self._last_obs
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if self._last_obs is not previous_obs:  # the env was reset: every sub-env starts a fresh episode

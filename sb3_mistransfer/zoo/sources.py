@@ -71,8 +71,12 @@ SPEC_KEYS: dict[str, str] = {
     "cache": "cache the built dataset on disk (default true)",
     "cache_dir": f"cache folder (default: ${CACHE_ENV_VAR}, else $XDG_CACHE_HOME or ~/.cache, /sb3_mistransfer/sources)",
 }
-#: LinearPolicy kwargs that change the behaviour density (the others only matter to the learner)
-DENSITY_KEYS = ("features", "degree", "scale", "bias", "log_std_init", "net_arch", "activation_fn")
+#: per behaviour class, the learner's policy kwargs that it inherits (they change its density; the others only
+#: matter to the learner), so that an MLP learner's ``net_arch`` does not reach linear behaviours
+DENSITY_KEYS: dict[str, tuple[str, ...]] = {
+    "LinearPolicy": ("features", "degree", "scale", "bias", "log_std_init"),
+    "MlpPolicy": ("net_arch", "activation_fn", "log_std_init"),
+}
 
 
 class SourcesSpecError(ValueError):
@@ -385,7 +389,8 @@ def plan_inline(
         behaviour_kwargs = _kwargs_mapping(spec["policy_kwargs"], f"{where}.policy_kwargs")
         kwargs_where = f"{where}.policy_kwargs"
     else:
-        behaviour_kwargs = {k: v for k, v in (policy_kwargs or {}).items() if k in DENSITY_KEYS}
+        inherited = DENSITY_KEYS.get(policy, ("log_std_init",))
+        behaviour_kwargs = {k: v for k, v in (policy_kwargs or {}).items() if k in inherited}
         kwargs_where = "policy_kwargs"
     first = None
     for k, task in enumerate(tasks):

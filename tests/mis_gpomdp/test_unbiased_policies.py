@@ -16,17 +16,21 @@ Both forms of the estimators are checked (``dense_scores``): the dense one (cumu
 control variates) and the surrogate one (vector-Jacobian products; PDCV and CV reduced to a cross-fitted scalar
 baseline), which must be unbiased too.
 
-Detectable relative bias with the tests' seeds (largest coordinate's 4 s.e. over the norm of the gradient):
+Detectable relative bias with the tests' seeds (``Z_LIMIT`` times the largest coordinate's standard error over the
+norm of the gradient; measured, default suite with 40 replications / slow suite with 400):
 
 ================  ==================  =====================  ======================
 estimator         LQG, MLP [4]        discrete cart-pole,    discrete cart-pole,
-                  (120 replications)  linear (120)           MLP [4] (120)
+                                      linear                 MLP [4]
 ================  ==================  =====================  ======================
-PD-MIS            0.12                0.10                   0.13
-PDCV              0.11                0.09                   0.12
-PDCV reduced      0.12                0.09                   0.13
-CV reduced        0.17                0.15                   0.21
+PD-MIS            0.284 / 0.091       0.247 / 0.076          0.210 / 0.058
+PDCV              0.223 / 0.074       0.103 / 0.033          0.062 / 0.018
+PDCV reduced      0.167 / 0.062       0.029 / 0.008          0.018 / 0.006
+CV reduced        0.450 / 0.144       0.472 / 0.074          0.107 / 0.030
 ================  ==================  =====================  ======================
+
+The wrong-behaviour variant is rejected in the slow suite with max |z| 9.5 (LQG), 79.8 and 79.9 (cart-pole).
+CV, a trajectory-level estimator, has the largest variance: its default-suite check catches only gross biases.
 """
 
 import warnings
@@ -115,14 +119,14 @@ ESTIMATORS = {
 #: the stated power, (slow suite) -> problem -> estimator -> bound (the module docstring's table, rounded up)
 DETECTABLE: dict[bool, dict[str, dict[str, float]]] = {
     False: {
-        "lqg-mlp": {"PD-MIS": 1.0, "PDCV": 1.0, "PDCV-reduced": 1.0, "CV-reduced": 1.0},
-        "cartpole-linear": {"PD-MIS": 1.0, "PDCV": 1.0, "PDCV-reduced": 1.0, "CV-reduced": 1.0},
-        "cartpole-mlp": {"PD-MIS": 1.0, "PDCV": 1.0, "PDCV-reduced": 1.0, "CV-reduced": 1.0},
+        "lqg-mlp": {"PD-MIS": 0.29, "PDCV": 0.23, "PDCV-reduced": 0.17, "CV-reduced": 0.46},
+        "cartpole-linear": {"PD-MIS": 0.25, "PDCV": 0.11, "PDCV-reduced": 0.04, "CV-reduced": 0.48},
+        "cartpole-mlp": {"PD-MIS": 0.22, "PDCV": 0.07, "PDCV-reduced": 0.03, "CV-reduced": 0.11},
     },
     True: {
-        "lqg-mlp": {"PD-MIS": 1.0, "PDCV": 1.0, "PDCV-reduced": 1.0, "CV-reduced": 1.0},
-        "cartpole-linear": {"PD-MIS": 1.0, "PDCV": 1.0, "PDCV-reduced": 1.0, "CV-reduced": 1.0},
-        "cartpole-mlp": {"PD-MIS": 1.0, "PDCV": 1.0, "PDCV-reduced": 1.0, "CV-reduced": 1.0},
+        "lqg-mlp": {"PD-MIS": 0.10, "PDCV": 0.08, "PDCV-reduced": 0.07, "CV-reduced": 0.15},
+        "cartpole-linear": {"PD-MIS": 0.08, "PDCV": 0.04, "PDCV-reduced": 0.02, "CV-reduced": 0.08},
+        "cartpole-mlp": {"PD-MIS": 0.07, "PDCV": 0.03, "PDCV-reduced": 0.01, "CV-reduced": 0.04},
     },
 }
 

@@ -212,6 +212,17 @@ def test_behaviour_kwargs_default_to_the_algorithm_density() -> None:
     assert dataset is not None and dataset.components[0].policy_kwargs["features"] == "polynomial"
 
 
+def test_behaviours_inherit_only_the_kwargs_of_their_own_class() -> None:
+    mlp_learner = {"net_arch": [4], "activation_fn": "relu", "log_std_init": -1.0, "theta_init": [0.0] * 13}
+    linear = plan_inline(small_spec(), LQG, policy_kwargs=mlp_learner)  # linear behaviours of an MLP learner
+    assert linear.policy == "LinearPolicy" and linear.policy_kwargs["log_std_init"] == -1.0
+    assert "net_arch" not in linear.policy_kwargs and "activation_fn" not in linear.policy_kwargs
+    network = plan_inline(small_spec(policy="MlpPolicy", policy_params=[[0.1] * 13]), LQG, policy_kwargs=mlp_learner)
+    assert network.policy_kwargs["net_arch"] == [4] and network.policy_kwargs["activation_fn"] == "relu"
+    with pytest.raises(SourcesSpecError, match=r"sources\.policy_params\[0\]: has 1 entries but MlpPolicy"):
+        plan_inline(small_spec(policy="MlpPolicy"), LQG, policy_kwargs=mlp_learner)
+
+
 def test_paths_and_lists_are_merged(tmp_path: Path) -> None:
     saved = collect_dataset(LQG, tasks=[{"A": 0.9}], policy_params=[[-0.2]], episodes_per_pair=3, seed=1)
     path = saved.save(tmp_path / "saved")

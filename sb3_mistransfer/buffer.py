@@ -82,6 +82,8 @@ class TrajectoryBuffer(TrajectoryStorage):
                 raise ValueError("a buffer with a target model needs a model_resolver for the source tasks")
             self.mixture = MixtureCache(self, target_model, model_resolver, cv_groups)
         self.policy_cache = CurrentPolicyCache(self)
+        if self.mixture is not None:
+            self.mixture.prefix_of = self.policy_cache.prefix
 
     @property
     def model_resolver(self) -> Callable[[Component], TransitionModel]:

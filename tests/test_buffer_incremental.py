@@ -5,6 +5,7 @@ import numpy as np
 
 import envs  # noqa: F401
 from sb3_mistransfer import MISGPOMDP, collect_dataset
+from sb3_mistransfer.common.distributions import GaussianDensity
 
 
 class RowCounter:
@@ -59,3 +60,45 @@ def test_an_iteration_adds_one_column_and_n0_rows(monkeypatch) -> None:  # type:
         buffer.log_mis_weights(family, theta), rebuilt.trajectory_buffer.log_mis_weights(family, theta), rtol=0, atol=1e-10
     )
     assert gym.make("mistransfer/LQG1D-v0").unwrapped.task == buffer.components[-1].meta.task
+
+
+def test_the_current_policy_is_evaluated_once_per_row_and_iteration(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """
+    The batch drawn at theta is a mixture component at theta, and theta is the policy whose weights the ESS rule and
+    the gradient need: its prefix on the stored rows is computed once (the ESS rule, before the batch), extended to
+    the new rows, and shared by the mixture's new column and the gradient step.
+    """
+    sources = collect_dataset(
+        "mistransfer/LQG1D-v0", [{"A": 0.9, "B": 1.1}, {"A": 1.1, "B": 0.95}], [[-0.2], [-0.4]], episodes_per_pair=4, seed=0
+    )
+    model = MISGPOMDP("mistransfer/LQG1D-v0", sources=sources, estimator="PDCV", n_min=3, ess_min=2, seed=0)
+    buffer = model.trajectory_buffer
+    assert buffer is not None and buffer.mixture is not None
+    model.learn(total_timesteps=1)
+    cache = buffer.policy_cache._prefix
+    original = cache.compute
+    computed: list[int] = []
+
+    def counting(family, params, rows):  # type: ignore[no-untyped-def]
+        computed.append(rows.stop - rows.start)
+        return original(family, params, rows)
+
+    cache.compute = counting  # type: ignore[method-assign]
+    many_rows: list[int] = []
+    original_many = GaussianDensity.log_prob_many
+
+    def counting_many(self, thetas, obs, actions):  # type: ignore[no-untyped-def]
+        many_rows.append(int(np.asarray(obs).shape[0]))
+        return original_many(self, thetas, obs, actions)
+
+    monkeypatch.setattr(GaussianDensity, "log_prob_many", counting_many)
+    n_before = len(buffer)
+    model.learn(total_timesteps=1, reset_num_timesteps=False)  # one more iteration
+    n_new = len(buffer) - n_before
+    assert n_new == 3
+    assert computed == [n_before, n_new], computed  # the old rows once, then the new ones
+    assert many_rows == [n_new], many_rows  # the mixture scored only the new rows itself (under earlier components)
+    family, theta = model.policy.density_family(), buffer.components[-1].params
+    # the shared prefix is the one a fresh evaluation gives
+    fresh = buffer.mixture._policy_prefix(family, theta, slice(0, len(buffer)))
+    np.testing.assert_allclose(buffer.policy_cache.prefix(family, theta), fresh, rtol=0, atol=1e-12)

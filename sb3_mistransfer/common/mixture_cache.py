@@ -226,6 +226,12 @@ class MixtureCache:
             raise ValueError("a MixtureCache must be attached to an empty storage")
         self._mixture: np.ndarray | None = None
         self._control_variates: tuple[np.ndarray, np.ndarray] | None = None
+        #: ``(family, params, rows) -> (n, T)`` policy prefix of stored rows (replaced by the buffer's cache)
+        self.prefix_of: Callable[[PolicyDensity, np.ndarray, slice], np.ndarray] = self._policy_prefix
+
+    def _policy_prefix(self, family: PolicyDensity, params: np.ndarray, rows: slice) -> np.ndarray:
+        storage = self.storage
+        return policy_prefix(family, params, storage.observations[rows], storage.actions[rows], storage.mask[rows])
 
     # -- allocation ---------------------------------------------------------------------------------------------
 
@@ -322,7 +328,10 @@ class MixtureCache:
         everything = slice(0, rows.stop)
         # Policy part of the new rows under every earlier component, and of all rows under the new one.
         self._accumulate(rows, storage.components[:-1])
-        self._accumulate(everything, [record])
+        # The learner's own batch was drawn from the current policy, whose prefix on every row the gradient step
+        # needs next: one evaluation serves both (``prefix_of``, the buffer's current-policy cache).
+        prefix = self.prefix_of(record.family, record.params, everything)[:, :, None]
+        self._accumulate(everything, [record], [self._sums_of_prefixes(everything, [record], prefix)])
         self._forget_queries()
 
     def _assign_group(self, task_index: int, is_target: bool, n_new: int) -> int:
@@ -377,22 +386,26 @@ class MixtureCache:
             family = members[0].family
             per_step = family.log_prob_many(np.stack([c.params for c in members]), obs, act)  # (n, T, m)
             per_step[~mask] = 0.0
-            log_weighted = np.cumsum(per_step, axis=1) + np.log([c.size for c in members])
-            groups = np.array([c.group for c in members])
-            group_parts = {int(group): log_sum_exp(log_weighted[:, :, groups == group]) for group in np.unique(groups)}
-            is_target = np.array([self.tasks[c.task_index].is_target for c in members])
-            target = log_sum_exp(log_weighted[:, :, is_target]) if is_target.any() else None
-            source = None
-            if (~is_target).any():
-                tasks = np.array([c.task_index for c in members])[~is_target]
-                source = log_sum_exp(log_weighted[:, :, ~is_target] + self._arrays["model_prefix"][rows][:, :, tasks])
-            sums.append(_TermSums(group_parts, target, source))
+            sums.append(self._sums_of_prefixes(rows, members, np.cumsum(per_step, axis=1)))
         return sums
 
-    def _accumulate(self, rows: Rows, comps: list[StoredComponent]) -> None:
-        """Add the terms of ``comps`` on ``rows`` to the group, target and source mixtures."""
+    def _sums_of_prefixes(self, rows: Rows, members: list[StoredComponent], prefixes: np.ndarray) -> _TermSums:
+        """:meth:`_term_sums` of components of one family from their policy prefixes ``(n, T, m)`` on ``rows``."""
+        log_weighted = prefixes + np.log([c.size for c in members])
+        groups = np.array([c.group for c in members])
+        group_parts = {int(group): log_sum_exp(log_weighted[:, :, groups == group]) for group in np.unique(groups)}
+        is_target = np.array([self.tasks[c.task_index].is_target for c in members])
+        target = log_sum_exp(log_weighted[:, :, is_target]) if is_target.any() else None
+        source = None
+        if (~is_target).any():
+            tasks = np.array([c.task_index for c in members])[~is_target]
+            source = log_sum_exp(log_weighted[:, :, ~is_target] + self._arrays["model_prefix"][rows][:, :, tasks])
+        return _TermSums(group_parts, target, source)
+
+    def _accumulate(self, rows: Rows, comps: list[StoredComponent], sums_list: list[_TermSums] | None = None) -> None:
+        """Add the terms of ``comps`` on ``rows`` (or the given ones) to the group, target and source mixtures."""
         arrays = self._arrays
-        for sums in self._term_sums(rows, comps):
+        for sums in self._term_sums(rows, comps) if sums_list is None else sums_list:
             group_policy = arrays["group_policy"]
             for group, part in sums.groups.items():
                 group_policy[rows, :, group] = log_add(group_policy[rows, :, group], part)

@@ -214,6 +214,8 @@ class MixtureCache:
         self.group_sizes: list[int] = []
         self.group_tasks: list[int] = []
         self._task_groups: dict[int, int] = {}
+        #: control-variate group of each stored component (by its ``uid``)
+        self._group_of: dict[int, int] = {}
         self._past_target_group: int | None = None
         self._current_target_group: int | None = None
         self._arrays: dict[str, np.ndarray] = {}
@@ -317,7 +319,8 @@ class MixtureCache:
         if densities.new_task is not None:
             self.tasks.append(densities.new_task)
         self._reserve()
-        record.group = self._assign_group(record.task_index, self.tasks[record.task_index].is_target, record.size)
+        is_target = self.tasks[record.task_index].is_target
+        self._group_of[record.uid] = self._assign_group(record.task_index, is_target, record.size)
         self._reserve()
         arrays = self._arrays
         rows = record.rows
@@ -362,9 +365,9 @@ class MixtureCache:
         group_policy[:, :, past] = log_add(group_policy[:, :, past], group_policy[:, :, current])
         group_policy[:, :, current] = -np.inf
         self.group_sizes[past] += self.group_sizes[current]
-        for comp in self.storage.components:
-            if comp.group == current:
-                comp.group = past
+        for uid, group in self._group_of.items():
+            if group == current:
+                self._group_of[uid] = past
         self.group_sizes[current] = n_new
         return current
 
@@ -392,7 +395,7 @@ class MixtureCache:
     def _sums_of_prefixes(self, rows: Rows, members: list[StoredComponent], prefixes: np.ndarray) -> _TermSums:
         """:meth:`_term_sums` of components of one family from their policy prefixes ``(n, T, m)`` on ``rows``."""
         log_weighted = prefixes + np.log([c.size for c in members])
-        groups = np.array([c.group for c in members])
+        groups = np.array([self._group_of[c.uid] for c in members])
         group_parts = {int(group): log_sum_exp(log_weighted[:, :, groups == group]) for group in np.unique(groups)}
         is_target = np.array([self.tasks[c.task_index].is_target for c in members])
         target = log_sum_exp(log_weighted[:, :, is_target]) if is_target.any() else None
@@ -434,8 +437,8 @@ class MixtureCache:
         self._compact_rows(keep)
         self._ill_rows = np.zeros(self.storage.n, dtype=bool)
         for comp in removed:
-            self.group_sizes[comp.group] -= comp.size
-        emptied = sorted({comp.group for comp in removed if self.group_sizes[comp.group] == 0})
+            self.group_sizes[self._group_of[comp.uid]] -= comp.size
+        emptied = sorted({self._group_of[c.uid] for c in removed if self.group_sizes[self._group_of[c.uid]] == 0})
         rows = slice(0, self.storage.n)
         if self.storage.n:
             terms = _TermSums({}, None, None)
@@ -448,6 +451,8 @@ class MixtureCache:
                 self._subtract("target_policy_mixture", rows, terms.target)
             if terms.source is not None:
                 self._subtract("source_mixture", rows, terms.source)
+        for comp in removed:
+            del self._group_of[comp.uid]
         self._drop_groups(emptied)
         self._restore_current_target_group()
         self._order_groups_as_built()
@@ -482,7 +487,7 @@ class MixtureCache:
         first: dict[int, int] = {}
         target_positions = []
         for position, comp in enumerate(self.storage.components):
-            first.setdefault(comp.group, position)
+            first.setdefault(self._group_of[comp.uid], position)
             if self.tasks[comp.task_index].is_target:
                 target_positions.append(position)
         if self._past_target_group is not None and self._current_target_group is not None:
@@ -501,8 +506,7 @@ class MixtureCache:
             columns[:n, :, len(kept) :] = -np.inf
         self.group_sizes = [self.group_sizes[g] for g in kept]
         self.group_tasks = [self.group_tasks[g] for g in kept]
-        for comp in self.storage.components:
-            comp.group = remap[comp.group]
+        self._group_of = {comp.uid: remap[self._group_of[comp.uid]] for comp in self.storage.components}
         self._task_groups = {task: remap[g] for task, g in self._task_groups.items() if g in remap}
         past, current = self._past_target_group, self._current_target_group
         self._past_target_group = None if past is None else remap.get(past)
@@ -516,7 +520,7 @@ class MixtureCache:
         if self.cv_groups != "task" or self._current_target_group is not None or self._past_target_group is None:
             return
         past = self._past_target_group
-        members = [c for c in self.storage.components if c.group == past]
+        members = [c for c in self.storage.components if self._group_of[c.uid] == past]
         newest = members[-1]
         if len(members) == 1:
             self._current_target_group, self._past_target_group = past, None
@@ -529,7 +533,7 @@ class MixtureCache:
         current = self._new_group(newest.task_index, newest.size)
         self._arrays["group_policy"][rows, :, current] = part
         self._arrays["group_removed"][rows, :, current] = -np.inf
-        newest.group = current
+        self._group_of[newest.uid] = current
         self._current_target_group = current
 
     def _recompute_ill_conditioned_rows(self) -> None:

@@ -30,13 +30,13 @@ _ROW_ARRAYS = ("lengths", "terminated", "truncated", "component")
 
 @dataclass
 class StoredComponent:
-    """One component in storage: its metadata, density family, task and rows (``group``: control-variate group)."""
+    """One component in storage: its metadata, density family, task, rows and an id unique within the storage."""
 
     meta: Component
     family: PolicyDensity
     task_index: int
     rows: slice
-    group: int = -1
+    uid: int = -1
 
     @property
     def size(self) -> int:
@@ -208,6 +208,7 @@ class TrajectoryStorage:
         self.target_reward_fn = target_reward_fn
         self.task_keys: list[str] = [target_key]
         self.components: list[StoredComponent] = []
+        self._next_uid = 0  # ids of stored components, never reused
         self.n = 0
         self.n_evicted_trajectories = 0
         self.n_evicted_components = 0
@@ -466,7 +467,8 @@ class TrajectoryStorage:
         for key in (*_STEP_ARRAYS, "lengths", "terminated", "truncated"):
             arrays[key][rows] = getattr(prepared, key)
         arrays["component"][rows] = len(self.components)
-        record = StoredComponent(prepared.meta, prepared.family, prepared.task_index, rows)
+        record = StoredComponent(prepared.meta, prepared.family, prepared.task_index, rows, uid=self._next_uid)
+        self._next_uid += 1
         self.components.append(record)
         self.n = rows.stop
         return record
@@ -563,4 +565,4 @@ class TrajectoryStorage:
         return dataset if components is None else dataset.select_components(components)
 
     def component_metadata(self) -> list[Mapping[str, Any]]:
-        return [c.meta.to_json() | {"episodes": c.size, "group": c.group} for c in self.components]
+        return [c.meta.to_json() | {"episodes": c.size} for c in self.components]

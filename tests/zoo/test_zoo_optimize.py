@@ -1,14 +1,11 @@
 """rl-zoo ``-optimize`` end to end: a 2-trial study of each algorithm, run as README's zoo commands (in subprocesses)."""
 
 import csv
-import importlib.util
 from pathlib import Path
 from typing import Any
 
 import pytest
 from zoo_testing import ZooRun, run_all
-
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("rl_zoo3") is None, reason="needs the zoo extra (rl_zoo3)")
 
 LQG = "mistransfer/LQG1D-v0"
 #: seed 2 made the former search space (n_min in [1, 10]) sample n_min = 1 in its first trial, which the default

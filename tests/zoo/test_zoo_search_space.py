@@ -4,14 +4,13 @@ from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
+import optuna  # rl_zoo3's dependency: the test extra installs it
 import pytest
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.config import validate_hyperparameters
 from sb3_mistransfer.zoo.search_space import SEARCH_SPACE, make_sampler, search_ranges
-
-optuna = pytest.importorskip("optuna")
 
 N_SEEDS = 60
 #: (algo, configured hyperparameters): the shipped configs' estimators and the settings that restrict the space

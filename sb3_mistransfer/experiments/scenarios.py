@@ -486,6 +486,7 @@ LQR_OFFLINE_STEPS_SCENARIO = Scenario(
     headline="distance",
     higher_is_better=False,
     kind="step-sizes",
+    seconds_per_seed=502.0,  # measured: 8 seeds x 120 variants, 4 017 s of CPU time
 )
 
 # -- Cart-pole (Section 6.2, Appendix D.2) ----------------------------------------------------------------------------

@@ -201,6 +201,7 @@ def test_the_skipped_set_stays_small() -> None:
             "estimator, 40 seeds, ~6 min",
             "docs/results.md: .venv/bin/python -m sb3_mistransfer.experiments list",
             'docs/zoo.md: .venv/bin/pip install -c constraints.txt -e ".[zoo]"',
+            "docs/model_estimators.md: .venv/bin/python -m sb3_mistransfer.examples.deterministic_dynamics --env cartpole",
         ]
     ), "skipped blocks changed:\n" + "\n".join(described)
 

@@ -710,7 +710,7 @@ CARTPOLE_STEP_SIZES_SCENARIO = replace(
     headline="eval_return",
     kind="step-sizes",
     evaluation_episodes=100,
-    seconds_per_seed=None,
+    seconds_per_seed=211.0,  # measured: 150 runs (24 variants), 1 317 s of CPU time
 )
 
 MINIGOLF_STEP_SIZES_SCENARIO = replace(
@@ -790,6 +790,7 @@ CARTPOLE_MLP_SCENARIO = replace(
         "pd-mis-ideal@adam-3e-03",
     ),
     seeds=10,
+    seconds_per_seed=None,
 )
 
 DISCRETE_CARTPOLE_ENV = "mistransfer/DiscreteCartPole-v0"
@@ -825,6 +826,7 @@ DISCRETE_CARTPOLE_SCENARIO = replace(
         _policy_sweep("PD-MIS", "gpomdp-iterates", CARTPOLE_N_MIN), {"adam": DISCRETE_STEP_SIZES}, "pd-mis-ideal@adam-3e-02"
     ),
     seeds=10,
+    seconds_per_seed=None,
 )
 
 SCENARIOS: dict[str, Scenario] = {

@@ -88,8 +88,9 @@ def main(argv: list[str] | None = None) -> None:
     if not args.no_offline:
         print(
             "The offline-step runs take several steps per batch on all stored data (sources and past batches), at the "
-            "same step size and on the same episodes budget; docs/results.md compares them at every step size over "
-            "40 seeds (lqr-offline-steps)."
+            "same step size and on the same episodes budget. At this small step (the paper's SGD 1e-5) one step per "
+            "batch is step-limited, so they gain much; at each learner's own best step size they end about as close as "
+            "one-step PDCV, but never diverge (docs/results.md, lqr-offline-steps, 40 seeds)."
         )
 
 

@@ -730,7 +730,7 @@ MINIGOLF_STEP_SIZES_SCENARIO = replace(
     headline="eval_return",
     kind="step-sizes",
     evaluation_episodes=100,
-    seconds_per_seed=None,
+    seconds_per_seed=230.0,  # measured: 96 runs (24 variants x 4 seeds), 921 s of CPU time
 )
 
 #: the network of the MLP cart-pole sweep: SB3's architecture, narrower than its 64 x 64 default to keep the sweep

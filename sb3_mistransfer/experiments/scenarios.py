@@ -790,7 +790,7 @@ CARTPOLE_MLP_SCENARIO = replace(
         "pd-mis-ideal@adam-3e-03",
     ),
     seeds=10,
-    seconds_per_seed=None,
+    seconds_per_seed=125.0,  # measured: 90 runs (15 variants x 6 seeds), 747 s of CPU time
 )
 
 DISCRETE_CARTPOLE_ENV = "mistransfer/DiscreteCartPole-v0"

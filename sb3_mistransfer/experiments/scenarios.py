@@ -826,7 +826,7 @@ DISCRETE_CARTPOLE_SCENARIO = replace(
         _policy_sweep("PD-MIS", "gpomdp-iterates", CARTPOLE_N_MIN), {"adam": DISCRETE_STEP_SIZES}, "pd-mis-ideal@adam-3e-02"
     ),
     seeds=10,
-    seconds_per_seed=230.0,  # measured: 60 runs (20 variants x 3 seeds), 691 s of CPU time
+    seconds_per_seed=222.0,  # measured: 120 runs (20 variants x 6 seeds), 1 334 s of CPU time
 )
 
 SCENARIOS: dict[str, Scenario] = {

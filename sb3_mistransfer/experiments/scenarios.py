@@ -352,8 +352,10 @@ LQR_SOURCE_DISTANCE_SCENARIO = Scenario(
 #: step sizes of the sweep: SGD around the paper's 1e-5, Adam on its own (parameter-space) scale
 SGD_STEP_SIZES = (1e-5, 3e-5, 1e-4, 3e-4, 1e-3)
 ADAM_STEP_SIZES = (1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
-#: the sweep's estimators: (key, label, estimator, sources, extra params)
-STEP_SIZE_LEARNERS: tuple[tuple[str, str, str, str | None, dict[str, Any]], ...] = (
+#: a learner row of :func:`_sweep`: (key, label, estimator, sources or None, extra MISGPOMDP kwargs)
+LearnerRow = tuple[str, str, str, str | None, dict[str, Any]]
+#: the sweep's estimators
+STEP_SIZE_LEARNERS: tuple[LearnerRow, ...] = (
     ("pd-is", "PD-IS", "PD-IS", "paper", {}),
     ("mis", "MIS", "MIS", "paper", {}),
     ("pd-mis", "PD-MIS", "PD-MIS", "paper", {}),
@@ -417,7 +419,7 @@ LQR_STEP_SIZES_SCENARIO = Scenario(
 )
 
 #: learners of the offline-steps sweep: (key, label, estimator, sources, extra params)
-OFFLINE_STEP_LEARNERS: tuple[tuple[str, str, str, str | None, dict[str, Any]], ...] = (
+OFFLINE_STEP_LEARNERS: tuple[LearnerRow, ...] = (
     ("pdcv-k1", "PDCV, 1 step", "PDCV", "paper", {}),
     ("pdcv-k5", "PDCV, <= 5 steps", "PDCV", "paper", {"offline_steps": 5}),
     ("pdcv-k20", "PDCV, <= 20 steps", "PDCV", "paper", {"offline_steps": 20}),
@@ -446,9 +448,7 @@ OFFLINE_STEP_LEARNERS: tuple[tuple[str, str, str, str | None, dict[str, Any]], .
 )
 
 
-def _sweep(
-    learners: Sequence[tuple[str, str, str, str | None, dict[str, Any]]], grids: Mapping[str, Sequence[float]], paper: str
-) -> tuple[Variant, ...]:
+def _sweep(learners: Sequence[LearnerRow], grids: Mapping[str, Sequence[float]], paper: str) -> tuple[Variant, ...]:
     """Every learner at every step size of the optimizers' grids (``paper``: the key of the paper's point)."""
     return tuple(
         Variant(
@@ -678,17 +678,28 @@ CARTPOLE_STEP_SIZES = (3e-4, 1e-3, 3e-3, 1e-2)
 MINIGOLF_STEP_SIZES = (3e-3, 1e-2, 3e-2, 1e-1)
 
 
-def _model_free_sweep(
-    estimator: str, sources: str, n_min: int
-) -> tuple[tuple[str, str, str, str | None, dict[str, Any]], ...]:
-    prefix = estimator.lower()
+def _transfer_row(estimator: str, sources: str | None, auto: bool = False) -> LearnerRow:
+    """A MIS learner with ``sources`` (ideal models) or without them (sample reuse), one step or 'auto' steps."""
+    key = f"{estimator.lower()}-{'ideal' if sources else 'sr'}" + ("-auto" if auto else "")
+    label = f"{estimator}, ideal models" if sources else f"{estimator} sample reuse"
+    return (key, label + (", auto steps" if auto else ""), estimator, sources, {"offline_steps": "auto"} if auto else {})
+
+
+def _gpomdp_controls(n_min: int) -> tuple[LearnerRow, LearnerRow]:
+    """GPOMDP as the paper runs it (batch 10) and with the MIS learners' number of steps (batch ``n_min``)."""
     return (
-        (f"{prefix}-ideal", f"{estimator}, ideal models", estimator, sources, {}),
-        (f"{prefix}-ideal-auto", f"{estimator}, ideal models, auto steps", estimator, sources, {"offline_steps": "auto"}),
-        (f"{prefix}-sr", f"{estimator} sample reuse", estimator, None, {}),
-        (f"{prefix}-sr-auto", f"{estimator} sample reuse, auto steps", estimator, None, {"offline_steps": "auto"}),
         ("gpomdp-10", "GPOMDP (batch 10)", "GPOMDP", None, {"batch_episodes": 10}),
         (f"gpomdp-{n_min}", f"GPOMDP (batch {n_min})", "GPOMDP", None, {"batch_episodes": n_min}),
+    )
+
+
+def _model_free_sweep(estimator: str, sources: str, n_min: int) -> tuple[LearnerRow, ...]:
+    return (
+        _transfer_row(estimator, sources),
+        _transfer_row(estimator, sources, auto=True),
+        _transfer_row(estimator, None),
+        _transfer_row(estimator, None, auto=True),
+        *_gpomdp_controls(n_min),
     )
 
 
@@ -741,14 +752,12 @@ CARTPOLE_MLP_STEP_SIZES = (1e-3, 3e-3, 1e-2)
 CARTPOLE_MLP_SOURCE_LEARNER = {"estimator": "GPOMDP", "batch_episodes": 10, "learning_rate": 3e-3, "optimizer": "adam"}
 
 
-def _policy_sweep(estimator: str, sources: str, n_min: int) -> tuple[tuple[str, str, str, str | None, dict[str, Any]], ...]:
-    prefix = estimator.lower()
+def _policy_sweep(estimator: str, sources: str, n_min: int) -> tuple[LearnerRow, ...]:
     return (
-        (f"{prefix}-ideal", f"{estimator}, ideal models", estimator, sources, {}),
-        ("pdcv-ideal", "PDCV, ideal models", "PDCV", sources, {}),
-        (f"{prefix}-sr", f"{estimator} sample reuse", estimator, None, {}),
-        ("gpomdp-10", "GPOMDP (batch 10)", "GPOMDP", None, {"batch_episodes": 10}),
-        (f"gpomdp-{n_min}", f"GPOMDP (batch {n_min})", "GPOMDP", None, {"batch_episodes": n_min}),
+        _transfer_row(estimator, sources),
+        _transfer_row("PDCV", sources),
+        _transfer_row(estimator, None),
+        *_gpomdp_controls(n_min),
     )
 
 

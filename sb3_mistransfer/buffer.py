@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from sb3_mistransfer.common.distributions import PolicyDensity
+from sb3_mistransfer.common.episodes import EpisodeBatch
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
 from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, Eviction, RewardFn, TrajectoryStorage, validate_cap
@@ -165,17 +166,7 @@ class TrajectoryBuffer(TrajectoryStorage):
                     f"dataset horizon {dataset.horizon} is shorter than the target horizon {self.horizon} and component "
                     f"{j} has episodes that did not terminate; their missing steps would bias the estimates"
                 )
-            self.add_component(
-                meta,
-                dataset.observations[rows],
-                dataset.actions[rows],
-                dataset.rewards[rows],
-                dataset.next_observations[rows],
-                dataset.lengths[rows],
-                dataset.terminated[rows],
-                dataset.truncated[rows],
-                name=names[j],
-            )
+            self.add_component(meta, dataset.episodes.select(rows), name=names[j])
         evicted = self.n_evicted_components - evicted_before
         if evicted:
             # Only components of this dataset or older ones can have been evicted while adding it.
@@ -188,17 +179,7 @@ class TrajectoryBuffer(TrajectoryStorage):
             )
 
     def add_component(
-        self,
-        meta: Component,
-        observations: np.ndarray,
-        actions: np.ndarray,
-        rewards: np.ndarray,
-        next_observations: np.ndarray,
-        lengths: np.ndarray,
-        terminated: np.ndarray,
-        truncated: np.ndarray,
-        behaviour_check: BehaviourCheck = "off",
-        name: str | None = None,
+        self, meta: Component, episodes: EpisodeBatch, behaviour_check: BehaviourCheck = "off", name: str | None = None
     ) -> int:
         """
         Append one component with its ``n_j`` trajectories and update every cache incrementally; with a cap, then
@@ -206,23 +187,14 @@ class TrajectoryBuffer(TrajectoryStorage):
 
         Everything is validated and computed before the buffer changes, so a refused component leaves it intact.
 
+        :param meta: the component's metadata (behaviour policy, task, origin)
+        :param episodes: its episodes (any horizon: longer ones are cut, shorter ones padded)
         :param behaviour_check: "off" (default, for batches the learner sampled itself), "warn" or "error" when the
             recorded behaviour policy does not explain the actions (see :meth:`TrajectoryStorage.prepare`)
         :param name: how messages name the component
         :return: the new component's index (after any eviction)
         """
-        prepared = self.prepare(
-            meta,
-            observations,
-            actions,
-            rewards,
-            next_observations,
-            lengths,
-            terminated,
-            truncated,
-            behaviour_check=behaviour_check,
-            name=name,
-        )
+        prepared = self.prepare(meta, episodes, behaviour_check=behaviour_check, name=name)
         if self.max_trajectories is not None and prepared.size > self.max_trajectories:
             raise ValueError(
                 f"a component of {prepared.size} trajectories ({meta.env_id} {meta.task}, origin {meta.origin}) cannot "

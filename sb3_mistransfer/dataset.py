@@ -14,7 +14,7 @@ import json
 import os
 import zipfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,7 @@ from sb3_mistransfer.common.distributions import (
     density_for_spaces,
     with_declared_features,
 )
+from sb3_mistransfer.common.episodes import EPISODE_ARRAYS, EpisodeBatch
 from sb3_mistransfer.common.files import atomic_write
 from sb3_mistransfer.common.tasks import env_identity
 from sb3_mistransfer.common.transitions import env_actions
@@ -37,7 +38,7 @@ FORMAT_NAME = "sb3_mistransfer.TrajectoryDataset"
 #: 2: behaviour parameters are arrays (``policy_params``, ``policy_param_offsets``), not JSON lists; 1 still loads
 FORMAT_VERSION = 2
 ORIGINS = ("source", "target")
-_ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "lengths", "terminated", "truncated", "component")
+_ARRAY_KEYS = (*EPISODE_ARRAYS, "component")
 #: what a dataset file is, for the messages of :meth:`TrajectoryDataset.load`
 FILE_DESCRIPTION = (
     "a TrajectoryDataset file is the .npz archive (a zip of numpy arrays: observations, actions, rewards, "
@@ -151,7 +152,8 @@ def task_key(env_id: str, task: Mapping[str, Any]) -> str:
 
 class TrajectoryDataset:
     """
-    Whole trajectories grouped in components, padded to a common horizon.
+    Whole trajectories grouped in components, padded to a common horizon: an
+    :class:`~sb3_mistransfer.common.episodes.EpisodeBatch` (``episodes``) with a component index per episode.
 
     :param observations: ``(N, T, obs_dim)`` states s_t
     :param actions: ``(N, T, action_dim)`` unclipped actions a_t
@@ -176,36 +178,38 @@ class TrajectoryDataset:
         component: np.ndarray,
         components: Sequence[Component],
     ) -> None:
-        self.observations = np.array(observations, dtype=np.float64)
-        self.actions = np.array(actions, dtype=np.float64)
-        self.rewards = np.array(rewards, dtype=np.float64)
-        self.next_observations = np.array(next_observations, dtype=np.float64)
-        self.lengths = np.array(lengths, dtype=np.int64)
-        self.terminated = np.array(terminated, dtype=bool)
-        self.truncated = np.array(truncated, dtype=bool)
+        self.episodes = EpisodeBatch(
+            np.array(observations, dtype=np.float64),
+            np.array(actions, dtype=np.float64),
+            np.array(rewards, dtype=np.float64),
+            np.array(next_observations, dtype=np.float64),
+            np.array(lengths, dtype=np.int64),
+            np.array(terminated, dtype=bool),
+            np.array(truncated, dtype=bool),
+        )
         self.component = np.array(component, dtype=np.int64)
         self.components = list(components)
         self._validate()
 
+    @classmethod
+    def from_batch(cls, episodes: EpisodeBatch, component: np.ndarray, components: Sequence[Component]) -> "TrajectoryDataset":
+        """
+        A dataset of the episodes of a batch (copied).
+
+        :param episodes: the episodes
+        :param component: ``(N,)`` component index of each episode
+        :param components: metadata of the components
+        """
+        return cls(**episodes.arrays(), component=component, components=components)
+
     # -- shape and content checks -------------------------------------------------------------------------------
 
-    def _validate(self) -> None:  # noqa: C901
-        obs, actions = self.observations, self.actions
-        if obs.ndim != 3 or actions.ndim != 3:
-            raise ValueError(f"observations and actions must be (N, T, dim) arrays, got {obs.shape} and {actions.shape}")
-        n, horizon = obs.shape[:2]
-        expected = {
-            "actions": (n, horizon, actions.shape[2]),
-            "rewards": (n, horizon),
-            "next_observations": obs.shape,
-            "lengths": (n,),
-            "terminated": (n,),
-            "truncated": (n,),
-            "component": (n,),
-        }
-        for name, shape in expected.items():
-            if getattr(self, name).shape != shape:
-                raise ValueError(f"{name} has shape {getattr(self, name).shape}, expected {shape}")
+    def _validate(self) -> None:
+        episodes = self.episodes
+        episodes.check_shapes()
+        n, horizon = episodes.n, episodes.horizon
+        if self.component.shape != (n,):
+            raise ValueError(f"component has shape {self.component.shape}, expected {(n,)}")
         if horizon < 1:
             raise ValueError("dataset horizon must be at least 1")
         if n and (self.lengths.min() < 1 or self.lengths.max() > horizon):
@@ -220,22 +224,14 @@ class TrajectoryDataset:
             if np.any(sizes == 0):
                 empty = [j for j in range(len(self.components)) if sizes[j] == 0]
                 raise ValueError(f"components {empty} have no trajectories")
-        mask = self.mask
-        for name in ("observations", "actions", "next_observations"):
-            values = getattr(self, name)
-            if not np.all(np.isfinite(values[mask])):
-                bad = int(np.flatnonzero((~np.isfinite(values).all(axis=2) & mask).any(axis=1))[0])
-                raise ValueError(f"{name} contain non-finite values (first in trajectory {bad})")
-            values[~mask] = 0.0
-        if not np.all(np.isfinite(self.rewards[mask])):
-            bad = int(np.flatnonzero((~np.isfinite(self.rewards) & mask).any(axis=1))[0])
-            raise ValueError(f"rewards contain non-finite values (first in trajectory {bad})")
-        self.rewards[~mask] = 0.0
-        obs_dim, action_dim = obs.shape[2], actions.shape[2]
+        bad = episodes.first_nonfinite()
+        if bad is not None:
+            raise ValueError(f"{bad[0]} contain non-finite values (first in trajectory {bad[1]})")
+        episodes.zero_padding()
         for j, comp in enumerate(self.components):
             if not isinstance(comp, Component):
                 raise TypeError(f"components[{j}] must be a Component, got {type(comp).__name__}")
-            family = density_family(comp.policy, comp.policy_kwargs, obs_dim, action_dim)
+            family = density_family(comp.policy, comp.policy_kwargs, episodes.obs_dim, episodes.action_dim)
             if comp.policy_params.shape[0] != family.n_params:
                 raise ValueError(
                     f"component {j} ({comp.env_id} {comp.task}): behaviour parameters have {comp.policy_params.shape[0]} "
@@ -245,8 +241,36 @@ class TrajectoryDataset:
     # -- views --------------------------------------------------------------------------------------------------
 
     @property
+    def observations(self) -> np.ndarray:
+        return self.episodes.observations
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self.episodes.actions
+
+    @property
+    def rewards(self) -> np.ndarray:
+        return self.episodes.rewards
+
+    @property
+    def next_observations(self) -> np.ndarray:
+        return self.episodes.next_observations
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return self.episodes.lengths
+
+    @property
+    def terminated(self) -> np.ndarray:
+        return self.episodes.terminated
+
+    @property
+    def truncated(self) -> np.ndarray:
+        return self.episodes.truncated
+
+    @property
     def n_trajectories(self) -> int:
-        return int(self.observations.shape[0])
+        return self.episodes.n
 
     def __len__(self) -> int:
         return self.n_trajectories
@@ -257,20 +281,20 @@ class TrajectoryDataset:
 
     @property
     def horizon(self) -> int:
-        return int(self.observations.shape[1])
+        return self.episodes.horizon
 
     @property
     def obs_dim(self) -> int:
-        return int(self.observations.shape[2])
+        return self.episodes.obs_dim
 
     @property
     def action_dim(self) -> int:
-        return int(self.actions.shape[2])
+        return self.episodes.action_dim
 
     @property
     def mask(self) -> np.ndarray:
         """``(N, T)`` True on valid steps."""
-        return np.arange(self.horizon)[None, :] < self.lengths[:, None]
+        return self.episodes.mask
 
     @property
     def component_sizes(self) -> np.ndarray:
@@ -279,6 +303,10 @@ class TrajectoryDataset:
     def rows(self, j: int) -> np.ndarray:
         """Indices of the trajectories of component ``j`` in data order."""
         return np.flatnonzero(self.component == j)
+
+    def episodes_of(self, j: int) -> EpisodeBatch:
+        """:return: the episodes of component ``j`` (copies)."""
+        return self.episodes.select(self.rows(j))
 
     def __repr__(self) -> str:
         return (
@@ -312,42 +340,10 @@ class TrajectoryDataset:
         :param horizon: new horizon
         :return: the new dataset
         """
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
-        if horizon == self.horizon:
-            return self.copy()
-        if horizon < self.horizon:
-            cut = self.lengths > horizon
-            return TrajectoryDataset(
-                self.observations[:, :horizon],
-                self.actions[:, :horizon],
-                self.rewards[:, :horizon],
-                self.next_observations[:, :horizon],
-                np.minimum(self.lengths, horizon),
-                self.terminated & ~cut,
-                self.truncated | cut,
-                self.component,
-                self.components,
-            )
-        pad = horizon - self.horizon
-
-        def padded(array: np.ndarray) -> np.ndarray:
-            return np.pad(array, [(0, 0), (0, pad)] + [(0, 0)] * (array.ndim - 2))
-
-        return TrajectoryDataset(
-            padded(self.observations),
-            padded(self.actions),
-            padded(self.rewards),
-            padded(self.next_observations),
-            self.lengths,
-            self.terminated,
-            self.truncated,
-            self.component,
-            self.components,
-        )
+        return TrajectoryDataset.from_batch(self.episodes.with_horizon(horizon), self.component, self.components)
 
     def copy(self) -> "TrajectoryDataset":
-        return TrajectoryDataset(**{key: getattr(self, key) for key in _ARRAY_KEYS}, components=self.components)
+        return TrajectoryDataset.from_batch(self.episodes, self.component, self.components)
 
     def merge(self, *others: "TrajectoryDataset") -> "TrajectoryDataset":
         """
@@ -367,13 +363,10 @@ class TrajectoryDataset:
                     f"cannot merge datasets with different spaces: obs_dim/action_dim {(self.obs_dim, self.action_dim)} "
                     f"vs {(other.obs_dim, other.action_dim)}"
                 )
-        horizon = max(d.horizon for d in datasets)
-        datasets = [d.with_horizon(horizon) for d in datasets]
         offsets = np.cumsum([0] + [d.n_components for d in datasets[:-1]])
-        arrays = {key: np.concatenate([getattr(d, key) for d in datasets]) for key in _ARRAY_KEYS if key != "component"}
         component = np.concatenate([d.component + off for d, off in zip(datasets, offsets, strict=True)])
         components = [c for d in datasets for c in d.components]
-        return TrajectoryDataset(component=component, components=components, **arrays)
+        return TrajectoryDataset.from_batch(EpisodeBatch.concatenate([d.episodes for d in datasets]), component, components)
 
     def select_components(self, indices: Sequence[int]) -> "TrajectoryDataset":
         """
@@ -385,10 +378,10 @@ class TrajectoryDataset:
         indices = [int(j) for j in indices]
         rows = np.concatenate([self.rows(j) for j in indices]) if indices else np.empty(0, dtype=np.int64)
         remap = {j: k for k, j in enumerate(indices)}
-        return TrajectoryDataset(
-            **{key: getattr(self, key)[rows] for key in _ARRAY_KEYS[:-1]},
-            component=np.array([remap[int(j)] for j in self.component[rows]], dtype=np.int64),
-            components=[self.components[j] for j in indices],
+        return TrajectoryDataset.from_batch(
+            self.episodes.select(rows),
+            np.array([remap[int(j)] for j in self.component[rows]], dtype=np.int64),
+            [self.components[j] for j in indices],
         )
 
     # -- persistence --------------------------------------------------------------------------------------------
@@ -408,7 +401,7 @@ class TrajectoryDataset:
             "format_version": FORMAT_VERSION,
             "components": [c.to_json(with_params=False) for c in self.components],
         }
-        arrays = {key: getattr(self, key) for key in _ARRAY_KEYS}
+        arrays: dict[str, Any] = self.episodes.arrays() | {"component": self.component}
         sizes = [c.policy_params.size for c in self.components]
         arrays["policy_params"] = np.concatenate([np.zeros(0), *(c.policy_params for c in self.components)])
         arrays["policy_param_offsets"] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
@@ -494,21 +487,19 @@ class TrajectoryDataset:
         obs_dim = np.asarray(first["observations"]).reshape(len(first["rewards"]), -1).shape[1]
         action_dim = np.asarray(first["actions"]).reshape(len(first["rewards"]), -1).shape[1]
         lengths = np.array([len(e["rewards"]) for e in episodes], dtype=np.int64)
-        horizon = int(lengths.max())
-        n = len(episodes)
-        obs = np.zeros((n, horizon, obs_dim))
-        actions = np.zeros((n, horizon, action_dim))
-        rewards = np.zeros((n, horizon))
-        next_obs = np.zeros((n, horizon, obs_dim))
+        batch = EpisodeBatch.empty(len(episodes), int(lengths.max()), obs_dim, action_dim)
         for i, episode in enumerate(episodes):
             length = lengths[i]
-            obs[i, :length] = np.asarray(episode["observations"], dtype=np.float64).reshape(length, obs_dim)
-            actions[i, :length] = np.asarray(episode["actions"], dtype=np.float64).reshape(length, action_dim)
-            rewards[i, :length] = episode["rewards"]
-            next_obs[i, :length] = np.asarray(episode["next_observations"], dtype=np.float64).reshape(length, obs_dim)
-        terminated = np.array([bool(e["terminated"]) for e in episodes])
-        truncated = np.array([bool(e["truncated"]) for e in episodes])
-        return cls(obs, actions, rewards, next_obs, lengths, terminated, truncated, np.asarray(component_of), components)
+            batch.observations[i, :length] = np.asarray(episode["observations"], dtype=np.float64).reshape(length, obs_dim)
+            batch.actions[i, :length] = np.asarray(episode["actions"], dtype=np.float64).reshape(length, action_dim)
+            batch.rewards[i, :length] = episode["rewards"]
+            batch.next_observations[i, :length] = np.asarray(episode["next_observations"], dtype=np.float64).reshape(
+                length, obs_dim
+            )
+            batch.terminated[i] = bool(episode["terminated"])
+            batch.truncated[i] = bool(episode["truncated"])
+        batch.lengths[:] = lengths
+        return cls.from_batch(batch, np.asarray(component_of), components)
 
 
 def _episode_horizon(env: gym.Env) -> int:
@@ -539,35 +530,6 @@ def _component_params(path: Path, contents: Mapping[str, np.ndarray], n_componen
             f"do not give one non-empty vector to each of {n_components} components"
         )
     return [flat[offsets[j] : offsets[j + 1]] for j in range(n_components)]
-
-
-@dataclass
-class _EpisodeBlock:
-    """Whole episodes of one task in ``(n, horizon, ...)`` arrays, rows in (policy, episode) order."""
-
-    observations: np.ndarray
-    actions: np.ndarray
-    rewards: np.ndarray
-    next_observations: np.ndarray
-    lengths: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-
-    def select(self, rows: slice) -> "_EpisodeBlock":
-        """:return: the block of the given rows (views)."""
-        return _EpisodeBlock(*(getattr(self, f.name)[rows] for f in fields(self)))
-
-    @classmethod
-    def empty(cls, n: int, horizon: int, obs_dim: int, action_dim: int) -> "_EpisodeBlock":
-        return cls(
-            np.zeros((n, horizon, obs_dim)),
-            np.zeros((n, horizon, action_dim)),
-            np.zeros((n, horizon)),
-            np.zeros((n, horizon, obs_dim)),
-            np.zeros(n, dtype=np.int64),
-            np.zeros(n, dtype=bool),
-            np.zeros(n, dtype=bool),
-        )
 
 
 def collect_dataset(
@@ -625,7 +587,7 @@ def collect_dataset(
     if params.ndim != 2 or params.shape[0] == 0 or not np.all(np.isfinite(params)):
         raise ValueError(f"policy_params must be a non-empty 2-D array of finite values, got shape {params.shape}")
     task_seeds = np.random.SeedSequence(seed).spawn(len(tasks))
-    blocks: dict[int, _EpisodeBlock] = {}
+    blocks: dict[int, EpisodeBatch] = {}
     components: list[Component] = []
     batched: list[_BatchedTask] = []
     for k, task in enumerate(tasks):
@@ -685,7 +647,7 @@ class _BatchedTask:
 
 def _collect_batched(
     env_id: str, tasks: list[_BatchedTask], params: np.ndarray, episodes_per_pair: int
-) -> dict[int, _EpisodeBlock]:
+) -> dict[int, EpisodeBatch]:
     """
     The episodes of every (task, policy) pair in one batched simulation (:class:`envs.vec_env.FirstEpisodes`): copy
     ``p * episodes_per_pair + e`` of a task runs policy ``p``; each time step samples every task's actions with its
@@ -699,7 +661,7 @@ def _collect_batched(
     policy_of_copy = np.repeat(np.arange(params.shape[0]), episodes_per_pair)
     horizon = max(t.horizon for t in tasks)
     total = simulation.n
-    block = _EpisodeBlock.empty(total, horizon, family.obs_dim, family.action_dim)
+    block = EpisodeBatch.empty(total, horizon, family.obs_dim, family.action_dim)
     action_shape: tuple[int, ...] = tuple(simulation.action_space.shape or ())
     obs = simulation.reset()
     actions = np.zeros((total, family.action_dim))
@@ -733,10 +695,10 @@ def _collect_sequential(
     episodes_per_pair: int,
     env_seed: np.random.SeedSequence,
     policy_seed: np.random.SeedSequence,
-) -> _EpisodeBlock:
+) -> EpisodeBatch:
     """Episodes one at a time in ``env`` (for envs without a batched version)."""
     n_policies = params.shape[0]
-    block = _EpisodeBlock.empty(n_policies * episodes_per_pair, horizon, family.obs_dim, family.action_dim)
+    block = EpisodeBatch.empty(n_policies * episodes_per_pair, horizon, family.obs_dim, family.action_dim)
     for p, (env_child, policy_child) in enumerate(zip(env_seed.spawn(n_policies), policy_seed.spawn(n_policies), strict=True)):
         reset_seed = int(env_child.generate_state(1)[0])
         rng = np.random.default_rng(policy_child)
@@ -752,7 +714,7 @@ def _run_episode(
     theta: np.ndarray,
     rng: np.random.Generator,
     seed: int | None,
-    block: _EpisodeBlock,
+    block: EpisodeBatch,
     row: int,
 ) -> None:
     obs, _ = env.reset(seed=seed)
@@ -776,19 +738,8 @@ def _run_episode(
     block.truncated[row] = bool(truncated) and not terminated
 
 
-def _assemble(blocks: list[_EpisodeBlock], components: list[Component], episodes_per_pair: int) -> TrajectoryDataset:
+def _assemble(blocks: list[EpisodeBatch], components: list[Component], episodes_per_pair: int) -> TrajectoryDataset:
     """One dataset padded to the longest episode (as ``from_episodes``), components in (task, policy) order."""
     horizon = max(int(b.lengths.max()) for b in blocks)
-
-    def stacked(name: str) -> np.ndarray:
-        arrays = [getattr(b, name) for b in blocks]
-        if arrays[0].ndim == 1:
-            return np.concatenate(arrays)
-        padded = [
-            np.pad(a[:, :horizon], [(0, 0), (0, horizon - min(a.shape[1], horizon))] + [(0, 0)] * (a.ndim - 2)) for a in arrays
-        ]
-        return np.concatenate(padded)
-
-    keys = ("observations", "actions", "rewards", "next_observations", "lengths", "terminated", "truncated")
     component = np.repeat(np.arange(len(components)), episodes_per_pair)
-    return TrajectoryDataset(**{key: stacked(key) for key in keys}, component=component, components=components)
+    return TrajectoryDataset.from_batch(EpisodeBatch.concatenate(blocks, horizon), component, components)

@@ -22,6 +22,7 @@ from scipy.special import logsumexp
 from sb3_mistransfer import estimators as est
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.distributions import PAPER_LOG_STD, density_family, linear_density
+from sb3_mistransfer.common.episodes import EpisodeBatch
 from sb3_mistransfer.dataset import Component, TrajectoryDataset, task_key
 
 ENV_ID = "hand/Gaussian1D-v0"
@@ -129,7 +130,7 @@ def simulate(meta: Component, n: int, rng: np.random.Generator, horizon: int = H
 
 
 def add(buffer: TrajectoryBuffer, world: World, meta: Component, arrays: dict[str, np.ndarray]) -> int:
-    index = buffer.add_component(meta, **arrays)
+    index = buffer.add_component(meta, EpisodeBatch(**arrays))
     world.added.append(Added(meta, arrays))
     return index
 
@@ -397,31 +398,31 @@ def test_refused_component_leaves_the_buffer_unchanged(cv_groups: str) -> None:
     good = simulate(good_meta, 3, rng)
 
     with pytest.raises(ValueError, match="behaviour parameters have 2 entries"):
-        buffer.add_component(make_meta([-0.3, 0.1], TARGET_TASK, origin="target"), **good)
+        buffer.add_component(make_meta([-0.3, 0.1], TARGET_TASK, origin="target"), EpisodeBatch(**good))
     nan_obs = {**good, "observations": good["observations"].copy()}
     nan_obs["observations"][1, 0, 0] = np.nan
     with pytest.raises(ValueError, match=r"observations .* non-finite"):
-        buffer.add_component(good_meta, **nan_obs)
+        buffer.add_component(good_meta, EpisodeBatch(**nan_obs))
     nan_reward = {**good, "rewards": good["rewards"].copy()}
     nan_reward["rewards"][0, 0] = np.inf
     with pytest.raises(ValueError, match=r"rewards .* non-finite"):
-        buffer.add_component(good_meta, **nan_reward)
+        buffer.add_component(good_meta, EpisodeBatch(**nan_reward))
     # A new task whose own model gives the data zero density: the task must not be registered either.
     bounded_task = {"A": 0.7, "B": 1.0, "support": 1.0}
     bounded_meta = make_meta(-0.3, bounded_task)
     far = {**good, "next_observations": good["next_observations"] + 50.0}
     with pytest.raises(ValueError, match="zero density"):
-        buffer.add_component(bounded_meta, **far)
+        buffer.add_component(bounded_meta, EpisodeBatch(**far))
     # A resolver that cannot build the model of a new task.
     buffer.model_resolver = lambda meta: (_ for _ in ()).throw(ValueError("no model for this task"))
     with pytest.raises(ValueError, match="no model"):
-        buffer.add_component(make_meta(-0.3, {"A": 2.0, "B": 2.0}), **good)
+        buffer.add_component(make_meta(-0.3, {"A": 2.0, "B": 2.0}), EpisodeBatch(**good))
     buffer.model_resolver = world.resolver
     with pytest.raises(ValueError, match="at least one trajectory"):
-        buffer.add_component(good_meta, **{k: v[:0] for k, v in good.items()})
+        buffer.add_component(good_meta, EpisodeBatch(**{k: v[:0] for k, v in good.items()}))
     bad_reward = make_buffer(world, cv_groups, reward_fn=lambda s, a, s2: np.zeros(1))
     with pytest.raises(ValueError, match="reward_fn"):
-        bad_reward.add_component(items[0][0], **items[0][1])
+        bad_reward.add_component(items[0][0], EpisodeBatch(**items[0][1]))
     assert len(bad_reward) == 0 and bad_reward.n_components == 0
 
     assert_unchanged(before, snapshot(buffer))
@@ -467,7 +468,7 @@ def test_source_rewards_are_rescored_and_target_rewards_kept() -> None:
     # Without a target reward function the recorded rewards are used for every component.
     plain = make_buffer(World(), "task", reward_fn=None)
     for meta, arrays in items:
-        plain.add_component(meta, **arrays)
+        plain.add_component(meta, EpisodeBatch(**arrays))
     np.testing.assert_array_equal(plain.rewards, np.where(mask, np.concatenate([a["rewards"] for _, a in items]), 0.0))
 
 
@@ -550,9 +551,10 @@ def test_buffer_reproduces_the_reference_vectors() -> None:
         rows = comp == j
         meta = make_meta(c["theta"], {"A": c["A"], "B": c["B"]}, log_std_init=log_std)
         n_j = int(rows.sum())
-        buffer.add_component(
-            meta, s[rows], a[rows], r[rows], s2[rows], np.full(n_j, horizon), np.zeros(n_j, bool), np.ones(n_j, bool)
+        episodes = EpisodeBatch.from_arrays(
+            s[rows], a[rows], r[rows], s2[rows], np.full(n_j, horizon), np.zeros(n_j, bool), np.ones(n_j, bool)
         )
+        buffer.add_component(meta, episodes)
     family = linear_density({"log_std_init": log_std}, 1, 1)
     theta = np.array([raw["theta"]])
     w = est.weights_from_log(buffer.log_mis_weights(family, theta))

@@ -31,6 +31,7 @@ from test_buffer import (
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common import mixture_cache
+from sb3_mistransfer.common.episodes import EpisodeBatch
 from sb3_mistransfer.common.trajectory_storage import components_to_evict
 from sb3_mistransfer.dataset import Component, task_key
 from sb3_mistransfer.mis_gpomdp.estimation import (
@@ -289,7 +290,7 @@ def test_storage_and_caches_stop_growing_under_a_cap() -> None:
     footprint = []
     for k in range(60):
         meta = make_meta(-0.3 - 0.001 * k, TARGET_TASK, origin="target")
-        buffer.add_component(meta, **simulate(meta, 2 + k % 3, rng))
+        buffer.add_component(meta, EpisodeBatch(**simulate(meta, 2 + k % 3, rng)))
         buffer.log_mis_weights(family, THETA)
         buffer.control_variates()
         footprint.append(buffer.nbytes)
@@ -302,7 +303,7 @@ def test_on_policy_buffer_evicts_too() -> None:
     buffer = TrajectoryBuffer(HORIZON, 1, 1, 0.95, task_key(ENV_ID, TARGET_TASK), None, max_components=1)
     family = current_family()
     for meta, arrays in sequence(np.random.default_rng(5)):
-        buffer.add_component(meta, **arrays)
+        buffer.add_component(meta, EpisodeBatch(**arrays))
         assert buffer.n_components == 1 and buffer.components[0].meta is meta
         np.testing.assert_array_equal(buffer.observations, np.where(buffer.mask[..., None], arrays["observations"], 0.0))
         scores = buffer.cumulative_scores(family, THETA, buffer.rows_of(0))
@@ -341,7 +342,7 @@ def test_bad_evictions_and_oversized_components_leave_the_buffer_unchanged() -> 
             buffer.evict(bad)  # type: ignore[list-item]
     big_meta = make_meta(-0.3, TARGET_TASK, origin="target")
     with pytest.raises(ValueError, match="cannot be stored under max_trajectories=6"):
-        buffer.add_component(big_meta, **simulate(big_meta, 7, np.random.default_rng(7)))
+        buffer.add_component(big_meta, EpisodeBatch(**simulate(big_meta, 7, np.random.default_rng(7))))
     assert_unchanged(before, snapshot(buffer))
 
 

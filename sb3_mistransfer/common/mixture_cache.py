@@ -287,7 +287,8 @@ class MixtureCache:
         if prepared.new_task_key is not None:
             new_task = Task(prepared.new_task_key, self.model_resolver(prepared.meta), is_target=False)
         tasks = self.tasks if new_task is None else [*self.tasks, new_task]
-        obs, act, nxt, mask = prepared.observations, prepared.actions, prepared.next_observations, prepared.mask
+        episodes, mask = prepared.episodes, prepared.mask
+        obs, act, nxt = episodes.observations, episodes.actions, episodes.next_observations
         model_prefix = np.stack([prefix_log_density(t.model.log_prob, obs, act, nxt, mask) for t in tasks], axis=2)
         own_policy = policy_prefix(prepared.family, prepared.meta.policy_params, obs, act, mask)
         own = own_policy[:, -1] + model_prefix[:, -1, prepared.task_index]

@@ -19,6 +19,7 @@ import numpy as np
 
 from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning
 from sb3_mistransfer.common.distributions import PolicyDensity, density_family
+from sb3_mistransfer.common.episodes import EpisodeBatch
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -54,25 +55,27 @@ class StoredComponent:
 
 @dataclass
 class PreparedComponent:
-    """A validated component fitted to the storage horizon, not yet stored (see :meth:`TrajectoryStorage.prepare`)."""
+    """
+    A validated component fitted to the storage horizon, not yet stored (see :meth:`TrajectoryStorage.prepare`).
+
+    :param episodes: its episodes at the storage horizon, zero on padded steps, with their recorded rewards
+    :param rewards: ``(n, T)`` their rewards under the target's reward function
+    """
 
     meta: Component
     family: PolicyDensity
     task_index: int
     new_task_key: str | None
-    observations: np.ndarray
-    actions: np.ndarray
-    next_observations: np.ndarray
-    raw_rewards: np.ndarray
+    episodes: EpisodeBatch
     rewards: np.ndarray
-    mask: np.ndarray
-    lengths: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
+
+    @cached_property
+    def mask(self) -> np.ndarray:
+        return self.episodes.mask
 
     @property
     def size(self) -> int:
-        return int(self.lengths.shape[0])
+        return self.episodes.n
 
     @property
     def is_target(self) -> bool:
@@ -324,29 +327,14 @@ class TrajectoryStorage:
 
     # -- adding data --------------------------------------------------------------------------------------------
 
-    def _fit_horizon(self, array: np.ndarray) -> np.ndarray:
-        length = array.shape[1]
-        if length >= self.horizon:
-            return array[:, : self.horizon]
-        pad = [(0, 0), (0, self.horizon - length)] + [(0, 0)] * (array.ndim - 2)
-        return np.pad(array, pad)
-
     def prepare(
-        self,
-        meta: Component,
-        observations: np.ndarray,
-        actions: np.ndarray,
-        rewards: np.ndarray,
-        next_observations: np.ndarray,
-        lengths: np.ndarray,
-        terminated: np.ndarray,
-        truncated: np.ndarray,
-        behaviour_check: BehaviourCheck = "off",
-        name: str | None = None,
+        self, meta: Component, episodes: EpisodeBatch, behaviour_check: BehaviourCheck = "off", name: str | None = None
     ) -> PreparedComponent:
         """
         Validate one component and fit it to the horizon without storing anything.
 
+        :param meta: the component's metadata
+        :param episodes: its episodes (longer ones are cut at the horizon and marked truncated, shorter ones padded)
         :param behaviour_check: test whether the recorded behaviour policy explains the actions
             (:meth:`~sb3_mistransfer.common.distributions.PolicyDensity.behaviour_test`): "warn" issues a
             :class:`~sb3_mistransfer.common.behaviour_check.BehaviourPolicyMismatchWarning`, "error" raises a
@@ -355,8 +343,9 @@ class TrajectoryStorage:
         :return: the prepared component, to be stored with :meth:`commit`
         """
         name = f"component {meta.env_id} {meta.task}" if name is None else name
-        n_new = int(np.asarray(lengths).shape[0])
-        if n_new == 0:
+        if not isinstance(episodes, EpisodeBatch):
+            raise TypeError(f"{name}: episodes must be an EpisodeBatch, got {type(episodes).__name__}")
+        if episodes.n == 0:
             raise ValueError("a component needs at least one trajectory")
         family = density_family(meta.policy, meta.policy_kwargs, self.obs_dim, self.action_dim)
         if meta.policy_params.shape[0] != family.n_params:
@@ -364,40 +353,26 @@ class TrajectoryStorage:
                 f"{name}: behaviour parameters have {meta.policy_params.shape[0]} entries, "
                 f"policy {meta.policy} {meta.policy_kwargs} expects {family.n_params}"
             )
-        recorded_lengths = np.asarray(lengths, dtype=np.int64)
-        cut = recorded_lengths > self.horizon
-        fitted_lengths = np.minimum(recorded_lengths, self.horizon)
-        obs = self._fit_horizon(np.asarray(observations, dtype=np.float64).reshape(n_new, -1, self.obs_dim))
-        act = self._fit_horizon(np.asarray(actions, dtype=np.float64).reshape(n_new, -1, self.action_dim))
-        nxt = self._fit_horizon(np.asarray(next_observations, dtype=np.float64).reshape(n_new, -1, self.obs_dim))
-        raw = self._fit_horizon(np.asarray(rewards, dtype=np.float64).reshape(n_new, -1))
-        mask = np.arange(self.horizon)[None, :] < fitted_lengths[:, None]
-        for key, values in (("observations", obs), ("actions", act), ("next_observations", nxt), ("rewards", raw)):
-            if not np.all(np.isfinite(values[mask])):
-                raise ValueError(f"{key} of {name} contain non-finite values")
+        # Copies in float64 (the caller's arrays are never written), then cut or padded to the horizon.
+        fitted = EpisodeBatch.from_arrays(**episodes.arrays(), obs_dim=self.obs_dim, action_dim=self.action_dim)
+        fitted = fitted.with_horizon(self.horizon)
+        bad = fitted.first_nonfinite()
+        if bad is not None:
+            raise ValueError(f"{bad[0]} of {name} contain non-finite values (first in trajectory {bad[1]})")
+        mask = fitted.mask
         if behaviour_check != "off":
-            self.check_behaviour(meta, obs, act, mask, behaviour_check, name)
+            self.check_behaviour(meta, fitted.observations, fitted.actions, mask, behaviour_check, name)
         key = meta.task_key
         task_index = self.task_keys.index(key) if key in self.task_keys else len(self.task_keys)
-        is_target = task_index == 0
-        obs = np.where(mask[..., None], obs, 0.0)
-        act = np.where(mask[..., None], act, 0.0)
-        nxt = np.where(mask[..., None], nxt, 0.0)
-        raw = np.where(mask, raw, 0.0)
+        fitted.zero_padding()
+        o, a, nxt, raw = fitted.observations, fitted.actions, fitted.next_observations, fitted.rewards
         return PreparedComponent(
             meta=meta,
             family=family,
             task_index=task_index,
             new_task_key=None if task_index < len(self.task_keys) else key,
-            observations=obs,
-            actions=act,
-            next_observations=nxt,
-            raw_rewards=raw,
-            rewards=raw if is_target else self._target_rewards(obs, act, nxt, raw, mask),
-            mask=mask,
-            lengths=fitted_lengths,
-            terminated=np.asarray(terminated, dtype=bool) & ~cut,
-            truncated=np.asarray(truncated, dtype=bool) | cut,
+            episodes=fitted,
+            rewards=raw if task_index == 0 else self._target_rewards(o, a, nxt, raw, mask),
         )
 
     def check_behaviour(
@@ -463,9 +438,12 @@ class TrajectoryStorage:
         if capacity != self._capacity:
             self._allocate(capacity)
         rows = slice(self.n, self.n + prepared.size)
-        arrays = self._arrays
-        for key in (*_STEP_ARRAYS, "lengths", "terminated", "truncated"):
-            arrays[key][rows] = getattr(prepared, key)
+        arrays, episodes = self._arrays, prepared.episodes
+        for key in ("observations", "actions", "next_observations", "lengths", "terminated", "truncated"):
+            arrays[key][rows] = getattr(episodes, key)
+        arrays["raw_rewards"][rows] = episodes.rewards
+        arrays["rewards"][rows] = prepared.rewards
+        arrays["mask"][rows] = prepared.mask
         arrays["component"][rows] = len(self.components)
         record = StoredComponent(prepared.meta, prepared.family, prepared.task_index, rows, uid=self._next_uid)
         self._next_uid += 1

@@ -740,16 +740,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             origin="target",
             info={"iteration": int(self._n_updates), "max_episode_steps": buffer.horizon},
         )
-        buffer.add_component(
-            meta,
-            recorder.observations,
-            recorder.actions,
-            recorder.rewards,
-            recorder.next_observations,
-            recorder.lengths,
-            recorder.terminated,
-            recorder.truncated,
-        )
+        buffer.add_component(meta, recorder.episodes)
         estimator = self.target_model_estimator
         if estimator is not None and not estimator.fixed and estimator.update(buffer):
             buffer.set_target_model(estimator)

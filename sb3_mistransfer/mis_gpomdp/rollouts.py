@@ -4,6 +4,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_mistransfer.common.episodes import EpisodeBatch
+
 
 def episode_quotas(n_episodes: int, n_envs: int) -> np.ndarray:
     """
@@ -18,7 +20,7 @@ def episode_quotas(n_episodes: int, n_envs: int) -> np.ndarray:
 
 class EpisodeRecorder:
     """
-    Accumulates the steps of every sub-env into per-episode rows of preallocated ``(n, T, ...)`` arrays.
+    Accumulates the steps of every sub-env into the rows of a preallocated batch of episodes (``episodes``).
 
     Each sub-env records its first ``quota`` episodes after the batch starts (steps after that are ignored). An
     episode that reaches the horizon without ending is cut there (truncated) and the sub-env's remaining steps of
@@ -34,13 +36,7 @@ class EpisodeRecorder:
         self.quotas = np.asarray(quotas, dtype=np.int64)
         self.horizon = int(horizon)
         n_envs, n_episodes = self.quotas.shape[0], int(self.quotas.sum())
-        self.observations = np.zeros((n_episodes, horizon, obs_dim))
-        self.actions = np.zeros((n_episodes, horizon, action_dim))
-        self.rewards = np.zeros((n_episodes, horizon))
-        self.next_observations = np.zeros((n_episodes, horizon, obs_dim))
-        self.lengths = np.zeros(n_episodes, dtype=np.int64)
-        self.terminated = np.zeros(n_episodes, dtype=bool)
-        self.truncated = np.zeros(n_episodes, dtype=bool)
+        self.episodes = EpisodeBatch.empty(n_episodes, horizon, obs_dim, action_dim)
         # Row of the episode each sub-env is recording: sub-env i fills rows offsets[i] .. offsets[i] + quota_i - 1.
         self._offsets = np.concatenate([[0], np.cumsum(self.quotas)[:-1]]).astype(np.int64)
         self._counted = np.zeros(n_envs, dtype=np.int64)
@@ -94,12 +90,13 @@ class EpisodeRecorder:
         finished: list[dict[str, Any]] = []
         envs: slice | np.ndarray = slice(None) if self._all_recording else self._envs
         if self._all_recording or self._envs.size:
+            batch = self.episodes
             steps = self._steps[envs]
             rows = self._rows[envs]
-            self.observations[rows, steps] = obs[envs]
-            self.actions[rows, steps] = actions[envs]
-            self.rewards[rows, steps] = rewards[envs]
-            self.next_observations[rows, steps] = new_obs[envs]
+            batch.observations[rows, steps] = obs[envs]
+            batch.actions[rows, steps] = actions[envs]
+            batch.rewards[rows, steps] = rewards[envs]
+            batch.next_observations[rows, steps] = new_obs[envs]
             self._steps[envs] += 1
             self._longest += 1
             if self._longest >= self.horizon or dones[envs].any():
@@ -115,6 +112,7 @@ class EpisodeRecorder:
     def _end_episodes(self, env_ids: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """Close the recorded episodes that ended or reached the horizon at this step."""
         finished: list[dict[str, Any]] = []
+        batch = self.episodes
         cuts = []
         for i in env_ids:
             done, cut = bool(dones[i]), bool(self._steps[i] >= self.horizon and not dones[i])
@@ -123,12 +121,12 @@ class EpisodeRecorder:
             row, length = self._rows[i], self._steps[i]
             if done:
                 terminal = np.asarray(infos[i]["terminal_observation"], dtype=np.float64).reshape(-1)
-                self.next_observations[row, length - 1] = terminal
+                batch.next_observations[row, length - 1] = terminal
                 finished.append(infos[i])
             truncated = bool(infos[i].get("TimeLimit.truncated", False)) or cut
-            self.lengths[row] = length
-            self.truncated[row] = truncated
-            self.terminated[row] = done and not truncated
+            batch.lengths[row] = length
+            batch.truncated[row] = truncated
+            batch.terminated[row] = done and not truncated
             self._counted[i] += 1
             self._steps[i] = 0
             self._rows[i] = self._offsets[i] + self._counted[i]
@@ -149,22 +147,22 @@ class EpisodeRecorder:
             return []
         if self._complete:
             return []
-        row, step = self._row, self._step
-        self.observations[row, step] = obs[0]
-        self.actions[row, step] = actions[0]
-        self.rewards[row, step] = rewards[0]
-        self.next_observations[row, step] = new_obs[0]
+        row, step, batch = self._row, self._step, self.episodes
+        batch.observations[row, step] = obs[0]
+        batch.actions[row, step] = actions[0]
+        batch.rewards[row, step] = rewards[0]
+        batch.next_observations[row, step] = new_obs[0]
         step += 1
         cut = step >= self.horizon and not done
         if not (done or cut):
             self._step = step
             return []
         if done:
-            self.next_observations[row, step - 1] = np.asarray(info["terminal_observation"], dtype=np.float64).reshape(-1)
+            batch.next_observations[row, step - 1] = np.asarray(info["terminal_observation"], dtype=np.float64).reshape(-1)
         truncated = bool(info.get("TimeLimit.truncated", False)) or cut
-        self.lengths[row] = step
-        self.truncated[row] = truncated
-        self.terminated[row] = done and not truncated
+        batch.lengths[row] = step
+        batch.truncated[row] = truncated
+        batch.terminated[row] = done and not truncated
         self._done_episodes += 1
         self._row, self._step, self._skip = row + 1, 0, cut
         self._complete = self._done_episodes >= int(self.quotas[0])

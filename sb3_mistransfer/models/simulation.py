@@ -10,11 +10,13 @@ shares the initial-state distribution: tasks differ only in their transition mod
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sb3_mistransfer.common.distributions import PolicyDensity
+from sb3_mistransfer.common.episodes import EpisodeBatch
 from sb3_mistransfer.common.transitions import TerminalFn, TransitionModel
 
 if TYPE_CHECKING:
@@ -33,36 +35,25 @@ class Behaviour:
 
 
 @dataclass
-class Rollouts:
+class Rollouts(EpisodeBatch):
     """
-    Simulated trajectories, padded to the horizon.
+    Simulated trajectories, padded to the horizon: an :class:`~sb3_mistransfer.common.episodes.EpisodeBatch`
+    (actions unclipped, rewards zero: the model estimators need none) with each row's behaviour policy.
 
-    :param observations: ``(R, T, obs_dim)``
-    :param actions: ``(R, T, action_dim)`` unclipped
-    :param next_observations: ``(R, T, obs_dim)``
-    :param mask: ``(R, T)`` valid steps
     :param behaviour: ``(R,)`` index of each row's behaviour policy
     """
 
-    observations: np.ndarray
-    actions: np.ndarray
-    next_observations: np.ndarray
-    mask: np.ndarray
     behaviour: np.ndarray
 
-    @property
-    def n(self) -> int:
-        return int(self.mask.shape[0])
-
-    def select(self, rows: slice | np.ndarray) -> "Rollouts":
-        """:return: the rollouts of the given rows."""
-        return Rollouts(
-            self.observations[rows], self.actions[rows], self.next_observations[rows], self.mask[rows], self.behaviour[rows]
-        )
+    @cached_property
+    def mask(self) -> np.ndarray:
+        """``(R, T)`` valid steps (a simulated batch never changes, so it is computed once)."""
+        return np.arange(self.horizon)[None, :] < self.lengths[:, None]
 
     def valid(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``obs``, ``actions``, ``next_obs`` of the valid steps, ``(m, dim)`` each in (row, time) order."""
-        return self.observations[self.mask], self.actions[self.mask], self.next_observations[self.mask]
+        mask = self.mask
+        return self.observations[mask], self.actions[mask], self.next_observations[mask]
 
 
 def initial_states(buffer: "TrajectoryBuffer", n: int, rng: np.random.Generator) -> np.ndarray:
@@ -106,10 +97,8 @@ def simulate(
             continue
         member_params = np.stack([behaviours[b].params for b in members])
         plans.append((family, row_index, member_params, np.searchsorted(members, rows[row_index])))
-    obs = np.zeros((n, horizon, obs_dim))
-    actions = np.zeros((n, horizon, action_dim))
-    next_obs = np.zeros((n, horizon, obs_dim))
-    mask = np.zeros((n, horizon), dtype=bool)
+    batch = EpisodeBatch.empty(n, horizon, obs_dim, action_dim)
+    obs, actions, next_obs = batch.observations, batch.actions, batch.next_observations
     state = np.asarray(starts, dtype=np.float64).copy()
     alive = np.ones(n, dtype=bool)
     for t in range(horizon):
@@ -117,13 +106,17 @@ def simulate(
         for family, row_index, member_params, member_index in plans:
             step_actions[row_index] = family.sample_per_row(member_params, member_index, state[row_index], rng)
         nxt = np.asarray(sample_next(state, step_actions, rng), dtype=np.float64)
-        obs[:, t], actions[:, t], next_obs[:, t], mask[:, t] = state, step_actions, nxt, alive
+        obs[:, t], actions[:, t], next_obs[:, t] = state, step_actions, nxt
+        batch.lengths += alive
         if is_terminal is not None:
-            alive = alive & ~np.asarray(is_terminal(nxt), dtype=bool)
+            ended = alive & np.asarray(is_terminal(nxt), dtype=bool)
+            batch.terminated |= ended
+            alive = alive & ~ended
         if not alive.any():
             break
         state = np.where(alive[:, None], nxt, state)
-    return Rollouts(obs, actions, next_obs, mask, np.asarray(rows))
+    batch.truncated[:] = alive
+    return Rollouts(**batch.arrays(), behaviour=np.asarray(rows))
 
 
 def mixture_rows(sizes: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -267,6 +267,7 @@ def test_single_env_recorder_path_equals_the_array_path(seed: int) -> None:
     assert single._single and not array._single
     assert single.complete and array.complete
     for key in ("observations", "actions", "rewards", "next_observations", "lengths", "terminated", "truncated"):
-        np.testing.assert_array_equal(getattr(single, key), getattr(array, key), err_msg=key)
-    assert np.all(single.terminated != single.truncated)
-    assert np.any(single.lengths == horizon) and np.any(single.lengths < horizon)
+        np.testing.assert_array_equal(getattr(single.episodes, key), getattr(array.episodes, key), err_msg=key)
+    episodes = single.episodes
+    assert np.all(episodes.terminated != episodes.truncated)
+    assert np.any(episodes.lengths == horizon) and np.any(episodes.lengths < horizon)

@@ -6,7 +6,6 @@ import os
 import pathlib
 import warnings
 from collections.abc import Callable, Iterable
-from functools import partial
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -27,11 +26,11 @@ from sb3_mistransfer.common.lean_vec_env import wrap_env
 from sb3_mistransfer.common.seeding import RunSeeds
 from sb3_mistransfer.common.transitions import TransitionModel, env_actions
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
-from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS, task_weight_statistics
+from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
+from sb3_mistransfer.mis_gpomdp.buffer_setup import build_learner_data, model_choice, source_datasets
 from sb3_mistransfer.mis_gpomdp.config import (
     check_learning_rate,
     check_sources,
-    check_vec_normalize,
     normalize_estimator,
     optimizer_class,
     validate_hyperparameters,
@@ -44,21 +43,20 @@ from sb3_mistransfer.mis_gpomdp.estimation import (
     importance_weights,
     weights_ess,
 )
+from sb3_mistransfer.mis_gpomdp.iteration_log import record_iteration
 from sb3_mistransfer.mis_gpomdp.log_schedule import LogInterval, LogSchedule
 from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, OfflineSettings, OfflineSteps, OfflineTrace, offline_settings
 from sb3_mistransfer.mis_gpomdp.policies import DensityPolicy, LinearPolicy, MlpPolicy
 from sb3_mistransfer.mis_gpomdp.resume import restore_streams, stream_states
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
 from sb3_mistransfer.mis_gpomdp.target import (
-    TargetTask,
     describe_target,
     with_default_time_limit,
     with_default_time_limits,
 )
-from sb3_mistransfer.mis_gpomdp.task_models import ModelChoice, build_task_models
+from sb3_mistransfer.mis_gpomdp.task_models import ModelChoice
 from sb3_mistransfer.models import ModelEstimator
-from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter
-from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood, PseudoLikelihoodStd
+from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihoodStd
 
 SelfMISGPOMDP = TypeVar("SelfMISGPOMDP", bound="MISGPOMDP")
 
@@ -309,7 +307,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._estimated_source_models: dict[str, TransitionModel] = {}
         if self.env is not None:
             self._warn_if_saved_data_is_left_out(stacklevel=4)  # (through load())
-            self._build_buffer(self._source_datasets())
+            self._build_buffer(source_datasets(self))
         if saved_streams is not None:
             self._pending_streams = saved_streams
             restore_streams(self)
@@ -379,135 +377,23 @@ class MISGPOMDP(OnPolicyAlgorithm):
             with_default_time_limits(env)
         return OnPolicyAlgorithm._wrap_env(wrap_env(env, verbose, monitor_wrapper), verbose, monitor_wrapper)
 
-    def _source_datasets(self) -> list[TrajectoryDataset]:
-        """The ``sources`` argument as the list of datasets the buffer starts with (empty for GPOMDP/REINFORCE)."""
-        sources = self.sources
-        if isinstance(sources, (str, os.PathLike)):
-            sources = TrajectoryDataset.load(sources)
-        elif sources is not None and not isinstance(sources, TrajectoryDataset):
-            raise TypeError(f"sources must be a TrajectoryDataset or a path to one, got {type(sources).__name__}")
-        if sources is None:
-            return []
-        if not self.is_transfer:
-            warnings.warn(f"estimator {self.estimator} uses only the last target batch: the sources are ignored", stacklevel=3)
-            return []
-        if len(sources) == 0:
-            warnings.warn(
-                "sources is an empty dataset: no source data is transferred, the run is plain sample reuse of the "
-                "learner's own batches",
-                stacklevel=3,
-            )
-            return []
-        check_sources(self, sources)
-        return [sources]
-
-    def _model_context(
-        self,
-        target: TargetTask,
-        gamma: float,
-        stream: str,
-        source_tasks: SourceTasksGetter | None = None,
-        pseudo_likelihood: PseudoLikelihood | None = None,
-    ) -> ModelContext:
-        """What the model estimators may know about the target, with their own random stream."""
-
-        def current_policy() -> tuple[Any, np.ndarray]:
-            return self.policy.density_family(), self.policy.get_params()
-
-        return ModelContext(
-            env_id=target.env_id,
-            task=target.task,
-            observation_space=self.observation_space,  # type: ignore[arg-type]
-            action_space=self.action_space,  # type: ignore[arg-type]
-            horizon=target.horizon,
-            gamma=gamma,
-            rng=self._seeds.generator(stream),
-            target_model=target.model,
-            stochastic_coordinates=target.stochastic_coordinates,
-            transition_noise=target.transition_noise,
-            is_terminal=target.is_terminal,
-            policy=current_policy,
-            source_tasks=source_tasks,
-            pseudo_likelihood=pseudo_likelihood,
-        )
-
     @property
     def model_choice(self) -> ModelChoice:
         """The configured densities: target-model estimator and source models."""
-        return ModelChoice(
-            self.is_transfer,
-            self.model_estimator,
-            self.model_estimator_kwargs,
-            self.source_models,
-            self.source_model_kwargs,
-            self.pseudo_likelihood_std,
-        )
+        return model_choice(self)
 
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
         """(Re)build the buffer and the target-model estimator for the current env and add ``datasets``."""
-        assert self.env is not None
-        check_vec_normalize(self.env)
-        target = describe_target(self.env, self.horizon)
-        gamma = float(target.gamma) if self._gamma_from_env and target.gamma is not None else float(self.gamma)
-        models = build_task_models(
-            self.model_choice, target, datasets, partial(self._model_context, target, gamma), self._pseudo_likelihood(target)
-        )
-        estimator = models.estimator
-        buffer = self._new_buffer(target, estimator, gamma, models.resolve)
-        for dataset in datasets:
-            other_envs = sorted({c.env_id for c in dataset.components} - {target.env_id})
-            if other_envs:
-                # Legitimate (e.g. LQR-v0 data for LQG1D-v0) when spaces and rewards agree, but worth a word.
-                warnings.warn(
-                    f"sources come from {other_envs}, not the target {target.env_id}: their densities use their own "
-                    "models and their rewards are re-scored with the target's reward_fn",
-                    stacklevel=3,
-                )
-            buffer.add_dataset(dataset)
-        if estimator is not None and not estimator.fixed and estimator.update(buffer):
-            buffer.set_target_model(estimator)
+        data = build_learner_data(self, datasets)
         # Commit only now: a refused dataset (load_dataset, set_env) leaves the model's data as it was.
-        self.gamma = gamma
-        self._target = target
-        self._estimated_source_models = models.estimated_sources
-        self._refit_sources_on_detection = models.fitted_before_detection
-        self.target_model_estimator = estimator
-        self.trajectory_buffer = buffer
+        self.gamma = data.gamma
+        self._target = data.target
+        self._pseudo = data.pseudo
+        self._estimated_source_models = data.estimated_sources
+        self._refit_sources_on_detection = data.refit_sources_on_detection
+        self.target_model_estimator = data.estimator
+        self.trajectory_buffer = data.buffer
         self._after_model_update()
-
-    def _pseudo_likelihood(self, target: TargetTask) -> PseudoLikelihood:
-        """
-        The run's treatment of deterministic transitions, for a new buffer: once they were detected, every rebuild
-        (and a loaded model) keeps the scale, recorded in :attr:`pseudo_likelihood_scale`.
-        """
-        obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
-        pseudo = PseudoLikelihood(self.pseudo_likelihood_std, obs_dim, target.env_id)
-        if pseudo.enabled and self.pseudo_likelihood_scale is not None:
-            pseudo.restore(np.asarray(self.pseudo_likelihood_scale, dtype=np.float64))
-        self._pseudo = pseudo
-        return pseudo
-
-    def _new_buffer(
-        self,
-        target: TargetTask,
-        estimator: ModelEstimator | None,
-        gamma: float,
-        resolver: Callable[[Component], TransitionModel],
-    ) -> TrajectoryBuffer:
-        """An empty buffer for ``target``; without a model estimator it keeps no mixture cache."""
-        return TrajectoryBuffer(
-            horizon=target.horizon,
-            obs_dim=int(np.prod(self.observation_space.shape)),  # type: ignore[arg-type]
-            action_dim=self.policy.action_dim,
-            gamma=gamma,
-            target_key=target.key,
-            target_model=estimator,
-            model_resolver=resolver,
-            target_reward_fn=target.reward_fn,
-            cv_groups=self.cv_groups,  # type: ignore[arg-type]
-            max_trajectories=self.max_trajectories,
-            max_components=self.max_components,
-        )
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """
@@ -522,7 +408,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if self.trajectory_buffer is None:
             # Built without an env (e.g. ``load(path, sources=...)`` without env): the sources were not added yet.
             self._warn_if_saved_data_is_left_out(stacklevel=3)
-            self._build_buffer(self._source_datasets())
+            self._build_buffer(source_datasets(self))
             return
         target = describe_target(self.env, self.horizon)  # type: ignore[arg-type]
         if not self.is_transfer:
@@ -774,62 +660,10 @@ class MISGPOMDP(OnPolicyAlgorithm):
         collected_at = self.policy.get_params()
         trace = InnerLoop(self, self._offline).run()
         self.offline_trace = trace
-        assert trace.first_weights is not None
-        weights, gradient = trace.first_weights, trace.steps[0].gradient
         self.last_ess = trace.steps[0].ess
-        self.last_weights = weights
+        self.last_weights = trace.first_weights
         self._n_updates += 1
-        self._record_returns(weights, collected_at, trace)
-
-        trajectory_weights = weights[:, -1]
-        theta = self.policy.get_params()
-        self.logger.record("train/ess", self.last_ess)
-        self.logger.record("train/batch_episodes", self.batch_size_episodes)
-        self.logger.record("train/weights_mean", float(trajectory_weights.mean()))
-        self.logger.record("train/weights_max", float(trajectory_weights.max()))
-        self.logger.record("train/weights_min", float(trajectory_weights.min()))
-        self.logger.record("train/weights_var", float(trajectory_weights.var()))
-        self.logger.record("train/grad_norm", float(np.linalg.norm(gradient)))
-        self.logger.record("train/n_trajectories", len(buffer))
-        self.logger.record("train/n_components", buffer.n_components)
-        if self.is_transfer:
-            self._record_task_statistics(trajectory_weights, buffer)
-        if buffer.capped:
-            self.logger.record("train/n_evicted", buffer.n_evicted_trajectories)
-            self.logger.record("train/n_evicted_components", buffer.n_evicted_components)
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        if theta.shape[0] <= 10:
-            for k, value in enumerate(theta):
-                self.logger.record(f"train/theta_{k}", float(value))
-        if self.policy.learn_log_std:
-            self.logger.record("train/std", float(np.exp(self.policy.get_log_std()).mean()))
-        if self.target_model_estimator is not None:
-            for name, value in self.target_model_estimator.diagnostics().items():
-                self.logger.record(f"train/model_{name}", value)
-
-    def _record_returns(self, weights: np.ndarray, theta: np.ndarray, trace: OfflineTrace) -> None:
-        """Log the return estimate at the batch's parameters and what the offline steps did."""
-        family = self.policy.density_family()  # the std is not changed by the steps unless it is learned
-        estimate, error = estimate_return(self.estimator_settings, self._require_data(), weights, family, theta)
-        self.logger.record("train/return_estimate", estimate)
-        self.logger.record("train/return_se", error)
-        if self._offline.max_steps > 1:
-            self.logger.record("train/offline_steps", trace.n_accepted)
-            self.logger.record("train/offline_stop", trace.stop, exclude="tensorboard")
-        if self._offline.automatic:
-            self.logger.record("train/bound", trace.steps[-1].bound)
-
-    def _record_task_statistics(self, trajectory_weights: np.ndarray, buffer: TrajectoryBuffer) -> None:
-        """
-        Log each task's share of the weight mass and the effective number of its trajectories
-        (``train/share_target``, ``train/ess_target``, ``train/share_source_<j>``, ``train/ess_source_<j>``; source
-        task ``j`` is ``trajectory_buffer.tasks[j]``, in order of appearance): which sources the estimate uses.
-        """
-        shares, sizes = task_weight_statistics(trajectory_weights, buffer.task_of_rows(), len(buffer.tasks))
-        for j, (share, size) in enumerate(zip(shares, sizes, strict=True)):
-            name = "target" if j == 0 else f"source_{j}"
-            self.logger.record(f"train/share_{name}", float(share))
-            self.logger.record(f"train/ess_{name}", float(size))
+        record_iteration(self, buffer, trace, collected_at)
 
     def default_total_timesteps(self) -> int:
         """:return: the budget of ``learn()`` without arguments: 100 iterations of the minimum batch size."""

@@ -142,15 +142,7 @@ class TrajectoryBuffer(TrajectoryStorage):
             )
         names = [f"{meta.origin} component {j} ({meta.env_id} {meta.task})" for j, meta in enumerate(dataset.components)]
         for j, meta in enumerate(dataset.components):
-            rows = dataset.rows(j)
-            self.check_behaviour(
-                meta,
-                dataset.observations[rows],
-                dataset.actions[rows],
-                dataset.mask[rows],
-                "error" if strict else "warn",
-                names[j],
-            )
+            self.check_behaviour(meta, dataset.episodes_of(j), "error" if strict else "warn", names[j])
         evicted_before = self.n_evicted_components
         added_before = self.n_components
         for j, meta in enumerate(dataset.components):
@@ -166,7 +158,7 @@ class TrajectoryBuffer(TrajectoryStorage):
                     f"dataset horizon {dataset.horizon} is shorter than the target horizon {self.horizon} and component "
                     f"{j} has episodes that did not terminate; their missing steps would bias the estimates"
                 )
-            self.add_component(meta, dataset.episodes.select(rows), name=names[j])
+            self.add_component(meta, dataset.episodes_of(j), name=names[j])
         evicted = self.n_evicted_components - evicted_before
         if evicted:
             # Only components of this dataset or older ones can have been evicted while adding it.

@@ -30,7 +30,7 @@ from test_buffer import (
 )
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
-from sb3_mistransfer.common import mixture_cache
+from sb3_mistransfer.common import log_space
 from sb3_mistransfer.common.episodes import EpisodeBatch
 from sb3_mistransfer.common.trajectory_storage import components_to_evict
 from sb3_mistransfer.dataset import Component, task_key
@@ -222,7 +222,7 @@ def test_eviction_of_a_dominant_component_stays_exact(cv_groups: str) -> None:
 
 def test_without_recomputation_the_adversarial_case_loses_every_digit(monkeypatch: pytest.MonkeyPatch) -> None:
     # The case above is adversarial: plain log-space subtraction (no condition limit) is wrong by far more than 1e-9.
-    monkeypatch.setattr(mixture_cache, "CONDITION_LIMIT", math.inf)
+    monkeypatch.setattr(log_space, "CONDITION_LIMIT", math.inf)
     world = World()
     buffer = adversarial_buffer(world, "task")
     buffer.evict([0, 2])
@@ -241,23 +241,23 @@ def test_log_add_and_log_sum_exp_match_numpy() -> None:
     a, b = 50.0 * rng.standard_normal((200, 7)), 50.0 * rng.standard_normal((200, 7))
     a[::5], b[::7], b[::3, 2] = -np.inf, -np.inf, 1e300  # empty terms, both empty, huge
     with np.errstate(over="ignore"):
-        np.testing.assert_allclose(mixture_cache.log_add(a, b), np.logaddexp(a, b), rtol=1e-15, atol=0)
-        np.testing.assert_allclose(mixture_cache.log_sum_exp(a), np.logaddexp.reduce(a, axis=1), rtol=1e-14, atol=0)
-    assert np.all(mixture_cache.log_sum_exp(np.full((3, 4), -np.inf)) == -np.inf)
-    np.testing.assert_array_equal(mixture_cache.log_sum_exp(a[:, :1]), a[:, 0])
+        np.testing.assert_allclose(log_space.log_add(a, b), np.logaddexp(a, b), rtol=1e-15, atol=0)
+        np.testing.assert_allclose(log_space.log_sum_exp(a), np.logaddexp.reduce(a, axis=1), rtol=1e-14, atol=0)
+    assert np.all(log_space.log_sum_exp(np.full((3, 4), -np.inf)) == -np.inf)
+    np.testing.assert_array_equal(log_space.log_sum_exp(a[:, :1]), a[:, 0])
 
 
 def test_log_subtract_flags_what_it_cannot_represent() -> None:
     total = np.array([np.log(3.0), 0.0, 0.0, np.log(2.0), -np.inf])
     part = np.array([0.0, 0.0, np.log(2.0), -np.inf, -np.inf])
-    result = mixture_cache.log_subtract(total, part)
+    result = log_space.log_subtract(total, part)
     np.testing.assert_allclose(result[[0, 3]], np.log([2.0, 2.0]), rtol=1e-15)
     assert np.isnan(result[1]) and np.isnan(result[2])  # nothing (or less than nothing) left: recompute
     assert result[4] == -np.inf  # an empty sum minus nothing stays empty
     removed = np.log(np.array([1.0, 499.0, 501.0]))
-    flags = mixture_cache.ill_conditioned(np.zeros(3), removed)  # condition numbers 3, 999, 1003
+    flags = log_space.ill_conditioned(np.zeros(3), removed)  # condition numbers 3, 999, 1003
     np.testing.assert_array_equal(flags, [False, False, True])
-    assert mixture_cache.ill_conditioned(np.array([np.nan, -np.inf]), np.array([-np.inf, -np.inf])).tolist() == [True, False]
+    assert log_space.ill_conditioned(np.array([np.nan, -np.inf]), np.array([-np.inf, -np.inf])).tolist() == [True, False]
 
 
 def test_the_current_policy_cache_is_compacted_not_stale() -> None:

@@ -5,7 +5,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sb3_mistransfer.common.distributions import PolicyDensity
-from sb3_mistransfer.common.mixture_cache import policy_prefix
+from sb3_mistransfer.common.log_space import policy_prefix
 from sb3_mistransfer.common.trajectory_storage import TrajectoryStorage
 
 #: ``(family, params, rows) -> (n, T, ...)`` array of the stored rows ``rows``

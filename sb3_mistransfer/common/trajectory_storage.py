@@ -19,12 +19,14 @@ import numpy as np
 
 from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning
 from sb3_mistransfer.common.distributions import PolicyDensity, density_family
-from sb3_mistransfer.common.episodes import EpisodeBatch
+from sb3_mistransfer.common.episodes import EPISODE_ARRAYS, EpisodeBatch
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 #: what :meth:`TrajectoryStorage.prepare` does when a component's actions do not fit its recorded behaviour policy
 BehaviourCheck = Literal["off", "warn", "error"]
+#: where the storage keeps the rewards an episode recorded in its own task (``rewards`` are the target's)
+_RECORDED_REWARDS = "raw_rewards"
 _STEP_ARRAYS = ("observations", "actions", "next_observations", "raw_rewards", "rewards", "mask")
 _ROW_ARRAYS = ("lengths", "terminated", "truncated", "component")
 
@@ -258,6 +260,12 @@ class TrajectoryStorage:
         return sum(array.nbytes for array in self._arrays.values())
 
     @property
+    def episodes(self) -> EpisodeBatch:
+        """The stored episodes with their recorded rewards (views of the storage arrays)."""
+        names = {key: _RECORDED_REWARDS if key == "rewards" else key for key in EPISODE_ARRAYS}
+        return EpisodeBatch(**{key: self.view(stored) for key, stored in names.items()})
+
+    @property
     def observations(self) -> np.ndarray:
         return self.view("observations")
 
@@ -361,46 +369,36 @@ class TrajectoryStorage:
             raise ValueError(f"{bad[0]} of {name} contain non-finite values (first in trajectory {bad[1]})")
         mask = fitted.mask
         if behaviour_check != "off":
-            self.check_behaviour(meta, fitted.observations, fitted.actions, mask, behaviour_check, name)
+            self.check_behaviour(meta, fitted, behaviour_check, name)
         key = meta.task_key
         task_index = self.task_keys.index(key) if key in self.task_keys else len(self.task_keys)
         fitted.zero_padding()
-        o, a, nxt, raw = fitted.observations, fitted.actions, fitted.next_observations, fitted.rewards
         return PreparedComponent(
             meta=meta,
             family=family,
             task_index=task_index,
             new_task_key=None if task_index < len(self.task_keys) else key,
             episodes=fitted,
-            rewards=raw if task_index == 0 else self._target_rewards(o, a, nxt, raw, mask),
+            rewards=fitted.rewards if task_index == 0 else self._target_rewards(fitted, mask),
         )
 
-    def check_behaviour(
-        self, meta: Component, obs: np.ndarray, act: np.ndarray, mask: np.ndarray, mode: BehaviourCheck, name: str
-    ) -> None:
+    def check_behaviour(self, meta: Component, episodes: EpisodeBatch, mode: BehaviourCheck, name: str) -> None:
         """
         Warn (``mode="warn"``) or raise (``"error"``) when the recorded behaviour policy of a component does not
         explain its actions (:meth:`~sb3_mistransfer.common.distributions.PolicyDensity.behaviour_test`).
 
         :param meta: the component's metadata
-        :param obs: ``(n, T, ...)`` observations (flattened to the storage's ``obs_dim``)
-        :param act: ``(n, T, ...)`` unclipped actions
-        :param mask: ``(n, T)`` valid steps
+        :param episodes: its episodes (observations flat at the storage's ``obs_dim``, unclipped actions)
         :param mode: "off", "warn" or "error"
         :param name: how the message names the component
         """
         if mode == "off":
             return
-        n = int(mask.shape[0])
         family = density_family(meta.policy, meta.policy_kwargs, self.obs_dim, self.action_dim)
-        obs = np.asarray(obs, dtype=np.float64).reshape(n, -1, self.obs_dim)
-        act = np.asarray(act, dtype=np.float64).reshape(n, -1, self.action_dim)
-        mask = np.asarray(mask, dtype=bool)
-        if meta.policy_params.shape[0] != family.n_params or not (
-            np.all(np.isfinite(obs[mask])) and np.all(np.isfinite(act[mask]))
-        ):
+        bad = episodes.first_nonfinite()
+        if meta.policy_params.shape[0] != family.n_params or (bad is not None and bad[0] in ("observations", "actions")):
             return  # prepare() refuses such a component with the precise reason
-        outcome = family.behaviour_test(meta.policy_params, obs, act, mask)
+        outcome = family.behaviour_test(meta.policy_params, episodes.observations, episodes.actions, episodes.mask)
         if outcome is None or not outcome.rejected:
             return
         message = (
@@ -412,13 +410,15 @@ class TrajectoryStorage:
             raise ValueError(message)
         warnings.warn(message, BehaviourPolicyMismatchWarning, stacklevel=3)
 
-    def _target_rewards(
-        self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray, raw: np.ndarray, mask: np.ndarray
-    ) -> np.ndarray:
+    def _target_rewards(self, episodes: EpisodeBatch, mask: np.ndarray) -> np.ndarray:
+        """``(n, T)`` the episodes' rewards under the target's reward function (zero on padded steps)."""
         if self.target_reward_fn is None:
-            return raw
+            return episodes.rewards
         rescored = np.zeros(mask.shape)
-        values = np.asarray(self.target_reward_fn(obs[mask], act[mask], nxt[mask]), dtype=np.float64)
+        values = np.asarray(
+            self.target_reward_fn(episodes.observations[mask], episodes.actions[mask], episodes.next_observations[mask]),
+            dtype=np.float64,
+        )
         if values.shape != (int(mask.sum()),) or not np.all(np.isfinite(values)):
             raise ValueError("the target reward_fn must return one finite reward per transition")
         rescored[mask] = values
@@ -438,10 +438,9 @@ class TrajectoryStorage:
         if capacity != self._capacity:
             self._allocate(capacity)
         rows = slice(self.n, self.n + prepared.size)
-        arrays, episodes = self._arrays, prepared.episodes
-        for key in ("observations", "actions", "next_observations", "lengths", "terminated", "truncated"):
-            arrays[key][rows] = getattr(episodes, key)
-        arrays["raw_rewards"][rows] = episodes.rewards
+        arrays = self._arrays
+        for key, values in prepared.episodes.arrays().items():
+            arrays[_RECORDED_REWARDS if key == "rewards" else key][rows] = values
         arrays["rewards"][rows] = prepared.rewards
         arrays["mask"][rows] = prepared.mask
         arrays["component"][rows] = len(self.components)
@@ -529,17 +528,7 @@ class TrajectoryStorage:
         """
         if self.n == 0:
             raise ValueError("the buffer holds no trajectories")
-        dataset = TrajectoryDataset(
-            self.observations,
-            self.actions,
-            self.raw_rewards,
-            self.next_observations,
-            self.lengths,
-            self.view("terminated"),
-            self.view("truncated"),
-            self.component,
-            [c.meta for c in self.components],
-        )
+        dataset = TrajectoryDataset.from_batch(self.episodes, self.component, [c.meta for c in self.components])
         return dataset if components is None else dataset.select_components(components)
 
     def component_metadata(self) -> list[Mapping[str, Any]]:

@@ -15,7 +15,7 @@ rows of the last target batch.
 An optional cap (``max_trajectories``, ``max_components``) bounds the stored data: after each added component,
 whole components are evicted -- the learner's past target batches oldest first, then the sources in the order they
 were added, the newest target batch only if nothing else is left, never the component just added -- and every
-cache shrinks with the storage (see :func:`~sb3_mistransfer.common.trajectory_storage.components_to_evict` for
+cache shrinks with the storage (see :func:`~sb3_mistransfer.common.eviction.components_to_evict` for
 why the rule keeps the estimators unbiased).
 """
 
@@ -26,9 +26,10 @@ import numpy as np
 
 from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.common.episodes import EpisodeBatch
+from sb3_mistransfer.common.eviction import Eviction, validate_cap
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
-from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, Eviction, RewardFn, TrajectoryStorage, validate_cap
+from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, RewardFn, TrajectoryStorage
 from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import log_balance_weights
@@ -207,7 +208,7 @@ class TrajectoryBuffer(TrajectoryStorage):
         Evict whole components until at most ``max_trajectories`` trajectories and ``max_components`` components
         remain: the learner's past target batches oldest first, then the sources in the order they were added, then
         the newest target batch; the last component is kept
-        (:func:`~sb3_mistransfer.common.trajectory_storage.components_to_evict`). Called by :meth:`add_component`.
+        (:func:`~sb3_mistransfer.common.eviction.components_to_evict`). Called by :meth:`add_component`.
 
         :return: the evicted components' indices before the eviction
         """

@@ -32,7 +32,7 @@ from test_buffer import (
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common import log_space
 from sb3_mistransfer.common.episodes import EpisodeBatch
-from sb3_mistransfer.common.trajectory_storage import components_to_evict
+from sb3_mistransfer.common.eviction import components_to_evict
 from sb3_mistransfer.dataset import Component, task_key
 from sb3_mistransfer.mis_gpomdp.estimation import (
     EstimatorSettings,

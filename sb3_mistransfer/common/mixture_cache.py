@@ -31,6 +31,7 @@ from typing import Literal
 import numpy as np
 
 from sb3_mistransfer.common.distributions import PolicyDensity
+from sb3_mistransfer.common.eviction import Eviction, compact_rows
 from sb3_mistransfer.common.log_space import (
     ill_conditioned,
     log_add,
@@ -39,13 +40,7 @@ from sb3_mistransfer.common.log_space import (
     policy_prefix,
     prefix_log_density,
 )
-from sb3_mistransfer.common.trajectory_storage import (
-    Eviction,
-    PreparedComponent,
-    StoredComponent,
-    TrajectoryStorage,
-    compact_rows,
-)
+from sb3_mistransfer.common.trajectory_storage import PreparedComponent, StoredComponent, TrajectoryStorage
 from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.dataset import Component
 from sb3_mistransfer.estimators import mixture_control_variates

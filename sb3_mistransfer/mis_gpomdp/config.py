@@ -6,8 +6,8 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
+from sb3_mistransfer.common.eviction import validate_cap
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
-from sb3_mistransfer.common.trajectory_storage import validate_cap
 from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS, ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.offline import offline_settings
 from sb3_mistransfer.models import make_model_estimator

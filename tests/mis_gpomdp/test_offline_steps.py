@@ -16,6 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
+from mis_gpomdp.trace_checks import assert_trace_replays
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, TrustBound, offline_settings
 
@@ -85,15 +86,7 @@ def test_one_offline_step_is_the_paper_algorithm(sources: TrajectoryDataset) -> 
 def test_every_inner_gradient_is_the_estimator_at_that_policy(sources: TrajectoryDataset, steps: Any, kwargs: dict) -> None:
     model = MISGPOMDP(LQG, sources=sources, **SETTINGS, offline_steps=steps, offline_kwargs=kwargs or None)
     model.learn(6 * 5 * 20)
-    trace = model.offline_trace
-    assert trace is not None and trace.steps
-    final = model.get_policy_params()
-    for step in trace.steps:
-        model.set_policy_params(step.theta)
-        np.testing.assert_allclose(model.estimate_gradient(), step.gradient, rtol=1e-12, atol=1e-12)
-        assert model.effective_sample_size() == pytest.approx(step.ess, rel=1e-12)
-    accepted = [step for step in trace.steps if step.accepted]
-    np.testing.assert_array_equal(accepted[-1].candidate if accepted else trace.steps[0].theta, final)
+    assert_trace_replays(model, rtol=1e-12)
 
 
 def test_the_ess_floor_ends_the_inner_loop(sources: TrajectoryDataset) -> None:

@@ -13,6 +13,7 @@ import pytest
 from scipy.special import log_softmax, logsumexp
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
+from mis_gpomdp.trace_checks import assert_trace_replays
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.models.discrete import DiscreteModelEstimator
 
@@ -53,14 +54,7 @@ def learner(name: str, **settings: Any) -> MISGPOMDP:
 def test_every_inner_gradient_is_the_estimator_at_that_policy(name: str, steps: Any) -> None:
     model = learner(name, offline_steps=steps)
     model.learn(300)  # a few iterations: these policies' episodes are short
-    trace = model.offline_trace
-    assert trace is not None and trace.steps
-    final = model.get_policy_params()
-    for step in trace.steps:
-        model.set_policy_params(step.theta)
-        np.testing.assert_allclose(model.estimate_gradient(), step.gradient, rtol=1e-10, atol=1e-12)
-    accepted = [step for step in trace.steps if step.accepted]
-    np.testing.assert_array_equal(accepted[-1].candidate if accepted else trace.steps[0].theta, final)
+    assert_trace_replays(model, rtol=1e-10)
 
 
 @pytest.mark.parametrize("name", list(CASES))

@@ -3,7 +3,10 @@ Unbiasedness of the transfer estimators with policies other than the linear Gaus
 categorical policies (linear and MLP) on the discrete cart-pole, whose episodes terminate.
 
 Design (as :mod:`test_unbiased_terminating`): every replication collects, with its own seed, a target-task batch
-with the target policy and source batches with two other behaviour policies in two other tasks. The package's
+with the target policy and source batches with two other behaviour policies in two other tasks. The target batch is
+drawn without the package (``env.reset`` / ``env.step`` of the registered env, actions from the network rebuilt
+here), so a package sampler that drew from another distribution than its density would show; the sources come
+from ``collect_dataset`` (the reference never sees them, so a wrong source sampler shows as a bias). The package's
 estimate at the target policy uses all of them (multiple importance sampling); the reference is an independent
 on-policy per-decision gradient of the target batch alone: the network rebuilt here from the documented flat layout
 (each layer's weight row-major, then its bias), log-densities and scores by torch autograd, a leave-one-out
@@ -17,38 +20,44 @@ control variates) and the surrogate one (vector-Jacobian products; PDCV and CV r
 baseline), which must be unbiased too.
 
 Detectable relative bias with the tests' seeds (``Z_LIMIT`` times the largest coordinate's standard error over the
-norm of the gradient; measured, default suite with 40 replications / slow suite with 400):
+norm of the gradient; measured, default suite with 60 replications / slow suite with 400):
 
 ================  ==================  =====================  ======================
 estimator         LQG, MLP [4]        discrete cart-pole,    discrete cart-pole,
                                       linear                 MLP [4]
 ================  ==================  =====================  ======================
-PD-MIS            0.284 / 0.091       0.247 / 0.076          0.210 / 0.058
-PDCV              0.223 / 0.074       0.103 / 0.033          0.062 / 0.018
-PDCV reduced      0.167 / 0.062       0.029 / 0.008          0.018 / 0.006
-CV reduced        0.450 / 0.144       0.472 / 0.074          0.107 / 0.030
+PD-MIS            0.289 / 0.093       0.284 / 0.077          0.134 / 0.054
+PDCV              0.147 / 0.078       0.137 / 0.037          0.048 / 0.019
+PDCV reduced      0.148 / 0.066       0.021 / 0.008          0.017 / 0.006
+CV reduced        0.376 / 0.153       0.229 / 0.081          0.075 / 0.031
 ================  ==================  =====================  ======================
 
-The wrong-behaviour variant is rejected in the slow suite with max |z| 9.5 (LQG), 79.8 and 79.9 (cart-pole).
+These numbers vary with the seeds by about a third (six other seeds of the default suite: PD-MIS 0.25-0.49 on the
+LQG, 0.22-0.33 on the linear cart-pole), the same spread whether the target batch comes from these raw rollouts or
+from ``collect_dataset``. The wrong-behaviour variant is rejected in the slow suite with max |z| 8.8 (LQG), 87.0
+(linear cart-pole) and 73.6 (MLP cart-pole).
 CV, a trajectory-level estimator, has the largest variance: its default-suite check catches only gross biases.
 """
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import pairwise
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from mis_gpomdp.monte_carlo import Verdict, check
-from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
+from sb3_mistransfer import MISGPOMDP, Component, TrajectoryDataset, collect_dataset
 from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning
-from sb3_mistransfer.common.distributions import PAPER_LOG_STD
+from sb3_mistransfer.common.distributions import PAPER_LOG_STD, density_for_spaces
 
 SIGMA = float(np.exp(PAPER_LOG_STD))
+Forward = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -119,14 +128,14 @@ ESTIMATORS = {
 #: the stated power, (slow suite) -> problem -> estimator -> bound (the module docstring's table, rounded up)
 DETECTABLE: dict[bool, dict[str, dict[str, float]]] = {
     False: {
-        "lqg-mlp": {"PD-MIS": 0.29, "PDCV": 0.23, "PDCV-reduced": 0.17, "CV-reduced": 0.46},
-        "cartpole-linear": {"PD-MIS": 0.25, "PDCV": 0.11, "PDCV-reduced": 0.04, "CV-reduced": 0.48},
-        "cartpole-mlp": {"PD-MIS": 0.22, "PDCV": 0.07, "PDCV-reduced": 0.03, "CV-reduced": 0.11},
+        "lqg-mlp": {"PD-MIS": 0.29, "PDCV": 0.15, "PDCV-reduced": 0.15, "CV-reduced": 0.38},
+        "cartpole-linear": {"PD-MIS": 0.29, "PDCV": 0.14, "PDCV-reduced": 0.03, "CV-reduced": 0.23},
+        "cartpole-mlp": {"PD-MIS": 0.14, "PDCV": 0.05, "PDCV-reduced": 0.02, "CV-reduced": 0.08},
     },
     True: {
-        "lqg-mlp": {"PD-MIS": 0.10, "PDCV": 0.08, "PDCV-reduced": 0.07, "CV-reduced": 0.15},
-        "cartpole-linear": {"PD-MIS": 0.08, "PDCV": 0.04, "PDCV-reduced": 0.02, "CV-reduced": 0.08},
-        "cartpole-mlp": {"PD-MIS": 0.07, "PDCV": 0.03, "PDCV-reduced": 0.01, "CV-reduced": 0.04},
+        "lqg-mlp": {"PD-MIS": 0.10, "PDCV": 0.08, "PDCV-reduced": 0.07, "CV-reduced": 0.16},
+        "cartpole-linear": {"PD-MIS": 0.08, "PDCV": 0.04, "PDCV-reduced": 0.01, "CV-reduced": 0.09},
+        "cartpole-mlp": {"PD-MIS": 0.06, "PDCV": 0.02, "PDCV-reduced": 0.01, "CV-reduced": 0.04},
     },
 }
 
@@ -152,6 +161,73 @@ def reference_network(problem: PolicyProblem, obs_dim: int, n_outputs: int, thet
             layers.append(th.nn.Tanh())
     assert start == theta.size, "the layout does not use every parameter"
     return th.nn.Sequential(*layers)
+
+
+def numpy_network(
+    problem: PolicyProblem, obs_dim: int, n_outputs: int, theta: np.ndarray
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The network of :func:`reference_network` as a numpy function of one state (to draw the target's actions)."""
+    network = reference_network(problem, obs_dim, n_outputs, theta)
+    layers = [
+        (m.weight.data.numpy(), None if m.bias is None else m.bias.data.numpy())
+        for m in network
+        if isinstance(m, th.nn.Linear)
+    ]
+
+    def forward(state: np.ndarray) -> np.ndarray:
+        value = np.asarray(state, dtype=np.float64)
+        for k, (weight, bias) in enumerate(layers):
+            value = weight @ value + (0.0 if bias is None else bias)
+            if k < len(layers) - 1:
+                value = np.tanh(value)
+        return value
+
+    return forward
+
+
+def raw_target_batch(problem: PolicyProblem, theta: np.ndarray, seed: int) -> TrajectoryDataset:
+    """
+    The target batch drawn without the package: ``env.reset`` / ``env.step`` of the registered env, actions from the
+    layout's network (a Gaussian with std ``SIGMA`` around its output, or a softmax over its logits).
+    """
+    env = gym.make(problem.env_id)
+    assert env.spec is not None and env.spec.max_episode_steps is not None
+    horizon, obs_dim = int(env.spec.max_episode_steps), int(np.prod(env.observation_space.shape))  # type: ignore[arg-type]
+    forward = numpy_network(problem, obs_dim, 2 if problem.discrete else 1, theta)
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for _ in range(problem.target_episodes):
+        state, _ = env.reset(seed=int(rng.integers(2**62)))
+        steps: dict[str, list[Any]] = {"observations": [], "actions": [], "rewards": [], "next_observations": []}
+        terminated = truncated = False
+        while not (terminated or truncated):
+            output = forward(state)
+            if problem.discrete:
+                probabilities = np.exp(output - output.max())
+                action: Any = int(rng.choice(2, p=probabilities / probabilities.sum()))
+                recorded = [float(action)]
+            else:
+                action = output + SIGMA * rng.standard_normal(1)
+                recorded = list(action)
+            next_state, reward, terminated, truncated, _ = env.step(action)
+            for key, value in zip(steps, (state, recorded, reward, next_state), strict=True):
+                steps[key].append(value)
+            state = next_state
+        episodes.append({**steps, "terminated": terminated, "truncated": truncated and not terminated})
+    meta = Component(
+        env_id=problem.env_id,
+        task=dict(env.unwrapped.task),  # type: ignore[attr-defined]
+        policy=problem.policy,
+        # the package's record of the policy's spaces (labels only: nothing here draws or scores with it)
+        policy_kwargs=density_for_spaces(
+            problem.policy, problem.policy_kwargs, env.observation_space, env.action_space
+        ).kwargs(),
+        policy_params=theta,
+        origin="target",
+        info={"max_episode_steps": horizon},
+    )
+    env.close()
+    return TrajectoryDataset.from_episodes(episodes, [0] * len(episodes), [meta]).with_horizon(horizon)
 
 
 def reference_gradient(problem: PolicyProblem, data: TrajectoryDataset, theta: np.ndarray, gamma: float) -> np.ndarray:
@@ -199,7 +275,7 @@ def replicate(problem: PolicyProblem, n_reps: int, seed: int, with_wrong: bool =
     references = []
     for rep_seed in np.random.SeedSequence(seed).generate_state(n_reps):
         seeds = np.random.SeedSequence(int(rep_seed)).generate_state(3)
-        target = collect_dataset(problem.env_id, [{}], [theta], problem.target_episodes, seed=int(seeds[0]), **kwargs)
+        target = raw_target_batch(problem, theta, int(seeds[0]))
         sources = collect_dataset(
             problem.env_id, list(problem.source_tasks), behaviours, problem.source_episodes, seed=int(seeds[1]), **kwargs
         )
@@ -253,7 +329,7 @@ def _arrays(data: TrajectoryDataset) -> dict[str, np.ndarray]:
 
 
 #: replications per problem: default suite / slow suite
-REPLICATIONS = {False: 40, True: 400}
+REPLICATIONS = {False: 60, True: 400}
 _CACHE: dict[tuple[str, bool], PolicyReplications] = {}
 
 

@@ -153,12 +153,12 @@ class EpisodeBatch:
     # -- transformations ----------------------------------------------------------------------------------------
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """:return: the record's arrays by name (the same objects, not copies)."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """:return: the episode arrays by name (:data:`EPISODE_ARRAYS`; the same objects, not copies)."""
+        return {name: getattr(self, name) for name in EPISODE_ARRAYS}
 
     def select(self: SelfEpisodeBatch, rows: slice | np.ndarray) -> SelfEpisodeBatch:
-        """:return: the episodes of ``rows`` (views for a slice)."""
-        return replace(self, **{name: array[rows] for name, array in self.arrays().items()})
+        """:return: the episodes of ``rows`` (views for a slice), with every per-episode field of a subclass."""
+        return replace(self, **{f.name: getattr(self, f.name)[rows] for f in fields(self)})
 
     def zero_padding(self) -> None:
         """Set every array to zero on padded steps, in place (so that sums over time ignore them)."""

@@ -305,8 +305,11 @@ class TrajectoryDataset:
         return np.flatnonzero(self.component == j)
 
     def episodes_of(self, j: int) -> EpisodeBatch:
-        """:return: the episodes of component ``j`` (copies)."""
-        return self.episodes.select(self.rows(j))
+        """:return: the episodes of component ``j`` (views of the dataset's arrays when its rows are contiguous)."""
+        rows = self.rows(j)
+        if rows.size and rows[-1] - rows[0] + 1 == rows.size:
+            return self.episodes.select(slice(int(rows[0]), int(rows[-1]) + 1))
+        return self.episodes.select(rows)
 
     def __repr__(self) -> str:
         return (

@@ -85,6 +85,8 @@ def test_from_arrays_copies_flattens_and_names_a_wrong_shape() -> None:
     assert observations[0, 0, 0, 0] == 0.0
     with pytest.raises(ValueError, match="rewards has shape"):
         EpisodeBatch.from_arrays(observations, np.zeros((2, 3)), np.zeros((2, 4)), observations, [3, 1], [0, 1], [1, 0])
+    with pytest.raises(ValueError, match=r"observations have 4 values per step \(shape \(2, 3, 2, 2\)\), expected 3"):
+        EpisodeBatch.from_arrays(observations, np.zeros((2, 3)), np.zeros((2, 3)), observations, [3, 1], [0, 1], [1, 0], 3)
     with pytest.raises(ValueError, match="actions must be an"):
         EpisodeBatch.from_arrays(observations, np.zeros(3), np.zeros((2, 3)), observations, [3, 1], [0, 1], [1, 0])
 
@@ -97,6 +99,8 @@ def test_select_keeps_a_subclass_fields() -> None:
     assert picked.lengths.tolist() == [3, 5] and set(picked.arrays()) == set(EPISODE_ARRAYS)
     obs, _, _ = picked.valid()
     assert obs.shape == (8, 2)
+    joined = EpisodeBatch.concatenate([rollouts, picked])  # a plain batch: the behaviour index is not an episode array
+    assert type(joined) is EpisodeBatch and joined.lengths.tolist() == [5, 2, 3, 3, 5]
 
 
 def test_a_dataset_and_the_buffer_hand_the_same_record_back() -> None:
@@ -114,5 +118,8 @@ def test_a_dataset_and_the_buffer_hand_the_same_record_back() -> None:
     stored = buffer.episodes  # cut to the buffer's horizon: episode 0 is truncated at 4 steps
     assert stored.lengths.tolist() == [4, 2, 3] and stored.truncated.tolist() == [True, False, False]
     np.testing.assert_array_equal(stored.rewards, episodes.rewards[:, :4])
+    three_per_step = np.concatenate([episodes.observations, episodes.observations[..., :1]], axis=2)
+    with pytest.raises(ValueError, match=r"component MyEnv-v0 .*: observations have 3 values per step .*expected 2"):
+        buffer.add_component(meta, EpisodeBatch(**{**episodes.arrays(), "observations": three_per_step}))
     with pytest.raises(TypeError, match="episodes must be an EpisodeBatch"):
         buffer.add_component(meta, episodes.arrays())  # type: ignore[arg-type]

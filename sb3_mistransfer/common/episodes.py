@@ -81,7 +81,10 @@ class EpisodeBatch:
             array = np.array(values, dtype=np.float64)
             if array.ndim < 2 or array.shape[0] != n:
                 raise ValueError(f"{name} must be an (n, T, ...) array for {n} episodes, got shape {array.shape}")
-            return array.reshape(n, array.shape[1], -1) if dim is None else array.reshape(n, array.shape[1], dim)
+            flat = int(np.prod(array.shape[2:], dtype=np.int64))
+            if dim is not None and flat != dim:
+                raise ValueError(f"{name} have {flat} values per step (shape {array.shape}), expected {dim}")
+            return array.reshape(n, array.shape[1], flat)
 
         batch = cls(
             steps(observations, "observations", obs_dim),
@@ -160,6 +163,11 @@ class EpisodeBatch:
         """:return: the episodes of ``rows`` (views for a slice), with every per-episode field of a subclass."""
         return replace(self, **{f.name: getattr(self, f.name)[rows] for f in fields(self)})
 
+    def valid(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``observations``, ``actions``, ``next_observations`` of the valid steps, ``(m, dim)`` each, (row, time) order."""
+        mask = self.mask
+        return self.observations[mask], self.actions[mask], self.next_observations[mask]
+
     def zero_padding(self) -> None:
         """Set every array to zero on padded steps, in place (so that sums over time ignore them)."""
         mask = self.mask
@@ -171,7 +179,8 @@ class EpisodeBatch:
         The batch padded (with zeros) or cut to ``horizon`` steps; an episode cut short is truncated, not terminated.
 
         :param horizon: new horizon
-        :return: a new batch (arrays copied when the horizon changes, shared otherwise)
+        :return: a new batch with copied arrays, or ``self`` itself when the horizon is already ``horizon`` (copy
+            before writing into the result)
         """
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -205,7 +214,8 @@ class EpisodeBatch:
             raise ValueError("no episode batches to concatenate")
         horizon = max(b.horizon for b in batches) if horizon is None else int(horizon)
         fitted = [b.with_horizon(horizon) for b in batches]
-        return cls(*(np.concatenate([getattr(b, name) for b in fitted]) for name in EPISODE_ARRAYS))
+        # a plain batch, also from subclasses (their extra fields are not episode arrays)
+        return EpisodeBatch(*(np.concatenate([getattr(b, name) for b in fitted]) for name in EPISODE_ARRAYS))
 
 
 __all__ = ["EPISODE_ARRAYS", "EpisodeBatch"]

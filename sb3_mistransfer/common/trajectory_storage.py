@@ -28,7 +28,7 @@ RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 BehaviourCheck = Literal["off", "warn", "error"]
 #: where the storage keeps the rewards an episode recorded in its own task (``rewards`` are the target's)
 _RECORDED_REWARDS = "raw_rewards"
-_STEP_ARRAYS = ("observations", "actions", "next_observations", "raw_rewards", "rewards", "mask")
+_STEP_ARRAYS = ("observations", "actions", "next_observations", _RECORDED_REWARDS, "rewards", "mask")
 _ROW_ARRAYS = ("lengths", "terminated", "truncated", "component")
 
 
@@ -62,6 +62,7 @@ class PreparedComponent:
     A validated component fitted to the storage horizon, not yet stored (see :meth:`TrajectoryStorage.prepare`).
 
     :param episodes: its episodes at the storage horizon, zero on padded steps, with their recorded rewards
+    :param mask: ``(n, T)`` their valid steps
     :param rewards: ``(n, T)`` their rewards under the target's reward function
     """
 
@@ -70,11 +71,8 @@ class PreparedComponent:
     task_index: int
     new_task_key: str | None
     episodes: EpisodeBatch
+    mask: np.ndarray
     rewards: np.ndarray
-
-    @cached_property
-    def mask(self) -> np.ndarray:
-        return self.episodes.mask
 
     @property
     def size(self) -> int:
@@ -137,7 +135,7 @@ class TrajectoryStorage:
             "observations": np.zeros((*shape, self.obs_dim)),
             "actions": np.zeros((*shape, self.action_dim)),
             "next_observations": np.zeros((*shape, self.obs_dim)),
-            "raw_rewards": np.zeros(shape),
+            _RECORDED_REWARDS: np.zeros(shape),
             "rewards": np.zeros(shape),
             "mask": np.zeros(shape, dtype=bool),
             "lengths": np.zeros(capacity, dtype=np.int64),
@@ -192,7 +190,7 @@ class TrajectoryStorage:
     @property
     def raw_rewards(self) -> np.ndarray:
         """``(N, T)`` rewards as recorded in each trajectory's own task."""
-        return self.view("raw_rewards")
+        return self.view(_RECORDED_REWARDS)
 
     @property
     def mask(self) -> np.ndarray:
@@ -269,7 +267,10 @@ class TrajectoryStorage:
                 f"policy {meta.policy} {meta.policy_kwargs} expects {family.n_params}"
             )
         # Copies in float64 (the caller's arrays are never written), then cut or padded to the horizon.
-        fitted = EpisodeBatch.from_arrays(**episodes.arrays(), obs_dim=self.obs_dim, action_dim=self.action_dim)
+        try:
+            fitted = EpisodeBatch.from_arrays(**episodes.arrays(), obs_dim=self.obs_dim, action_dim=self.action_dim)
+        except ValueError as error:
+            raise ValueError(f"{name}: {error}") from error
         fitted = fitted.with_horizon(self.horizon)
         bad = fitted.first_nonfinite()
         if bad is not None:
@@ -286,6 +287,7 @@ class TrajectoryStorage:
             task_index=task_index,
             new_task_key=None if task_index < len(self.task_keys) else key,
             episodes=fitted,
+            mask=mask,
             rewards=fitted.rewards if task_index == 0 else self._target_rewards(fitted, mask),
         )
 

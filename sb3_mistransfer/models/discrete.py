@@ -210,13 +210,7 @@ class DiscreteModelEstimator(ModelEstimator):
     def _absorb_target_data(self, buffer: "TrajectoryBuffer") -> bool:
         new = [c for c in buffer.components if c.task_index == 0 and id(c) not in self._processed]
         for comp in new:
-            rows = comp.rows
-            mask = buffer.mask[rows]
-            obs, actions, next_obs = (
-                buffer.observations[rows][mask],
-                buffer.actions[rows][mask],
-                buffer.next_observations[rows][mask],
-            )
+            obs, actions, next_obs = buffer.episodes.select(comp.rows).valid()
             for h, model in enumerate(self.models):
                 values = np.asarray(model.log_prob(obs, actions, next_obs), dtype=np.float64)
                 if np.any(np.isnan(values)):

@@ -253,16 +253,12 @@ def task_transitions(buffer: "TrajectoryBuffer", task_index: int) -> tuple[np.nd
     :param task_index: 0 for the target task
     :return: ``obs``, ``actions``, ``next_obs``, each ``(n, dim)``
     """
-    rows = buffer.task_of_rows() == task_index
-    mask = buffer.mask[rows]
-    return buffer.observations[rows][mask], buffer.actions[rows][mask], buffer.next_observations[rows][mask]
+    return buffer.episodes.select(buffer.task_of_rows() == task_index).valid()
 
 
 def source_transitions(buffer: "TrajectoryBuffer") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every valid transition of every non-target task."""
-    rows = buffer.task_of_rows() != 0
-    mask = buffer.mask[rows]
-    return buffer.observations[rows][mask], buffer.actions[rows][mask], buffer.next_observations[rows][mask]
+    return buffer.episodes.select(buffer.task_of_rows() != 0).valid()
 
 
 def random_subset(n: int, size: int, rng: np.random.Generator) -> np.ndarray:

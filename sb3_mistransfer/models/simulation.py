@@ -10,7 +10,6 @@ shares the initial-state distribution: tasks differ only in their transition mod
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -44,16 +43,6 @@ class Rollouts(EpisodeBatch):
     """
 
     behaviour: np.ndarray
-
-    @cached_property
-    def mask(self) -> np.ndarray:
-        """``(R, T)`` valid steps (a simulated batch never changes, so it is computed once)."""
-        return np.arange(self.horizon)[None, :] < self.lengths[:, None]
-
-    def valid(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``obs``, ``actions``, ``next_obs`` of the valid steps, ``(m, dim)`` each in (row, time) order."""
-        mask = self.mask
-        return self.observations[mask], self.actions[mask], self.next_observations[mask]
 
 
 def initial_states(buffer: "TrajectoryBuffer", n: int, rng: np.random.Generator) -> np.ndarray:

@@ -48,16 +48,9 @@ def task_transitions_of(
     """
     pieces: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     for dataset in datasets:
-        mask = dataset.mask
         for j, comp in enumerate(dataset.components):
-            key = comp.task_key
-            if key == exclude_key:
-                continue
-            rows = dataset.rows(j)
-            valid = mask[rows]
-            pieces.setdefault(key, []).append(
-                (dataset.observations[rows][valid], dataset.actions[rows][valid], dataset.next_observations[rows][valid])
-            )
+            if comp.task_key != exclude_key:
+                pieces.setdefault(comp.task_key, []).append(dataset.episodes_of(j).valid())
     return {
         key: tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[misc]
         for key, parts in pieces.items()

@@ -19,7 +19,6 @@ cache shrinks with the storage (see :func:`~sb3_mistransfer.common.eviction.comp
 why the rule keeps the estimators unbiased).
 """
 
-import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -31,6 +30,7 @@ from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, Mixture
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
 from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, RewardFn, TrajectoryStorage
 from sb3_mistransfer.common.transitions import TransitionModel
+from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import log_balance_weights
 
@@ -163,12 +163,11 @@ class TrajectoryBuffer(TrajectoryStorage):
         evicted = self.n_evicted_components - evicted_before
         if evicted:
             # Only components of this dataset or older ones can have been evicted while adding it.
-            warnings.warn(
+            warn_user(
                 f"the cap (max_trajectories={self.max_trajectories}, max_components={self.max_components}) evicted "
                 f"{evicted} of {added_before + dataset.n_components} components while adding a dataset of "
                 f"{dataset.n_components}: {len(self)} trajectories in {self.n_components} components are kept "
                 "(oldest components first)",
-                stacklevel=2,
             )
 
     def add_component(

@@ -17,12 +17,13 @@ are then in the spec), or give the wrapper a ``task`` property.
 
 import inspect
 import json
-import warnings
 from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
 from gymnasium.envs.registration import EnvSpec
+
+from sb3_mistransfer.common.user_warnings import warn_user
 
 #: ``gym.make`` keyword arguments that do not change the dynamics
 NON_TASK_KWARGS = frozenset({"render_mode"})
@@ -101,10 +102,9 @@ def _wrapper_attr(env: gym.Env, name: str) -> Any:
 
 def warn_unknown_task(name: str) -> None:
     """Warn that an env's task parameters cannot be read (no ``gym.make`` spec, no ``task`` attribute)."""
-    warnings.warn(
+    warn_user(
         f"cannot tell the task parameters of {name}: it was not built with gym.make and has no `task` attribute, so "
         "its trajectories are treated as a task of their own (never the same dynamics as recorded source data)",
-        stacklevel=3,
     )
 
 

@@ -9,7 +9,6 @@ added and at their metadata (origin, task, size), never at their trajectories, r
 :func:`~sb3_mistransfer.common.eviction.components_to_evict`.
 """
 
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -21,6 +20,7 @@ from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarnin
 from sb3_mistransfer.common.distributions import PolicyDensity, density_family
 from sb3_mistransfer.common.episodes import EPISODE_ARRAYS, EpisodeBatch
 from sb3_mistransfer.common.eviction import Eviction, compact_rows, components_to_evict
+from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -317,7 +317,7 @@ class TrajectoryStorage:
         )
         if mode == "error":
             raise ValueError(message)
-        warnings.warn(message, BehaviourPolicyMismatchWarning, stacklevel=3)
+        warn_user(message, BehaviourPolicyMismatchWarning)
 
     def _target_rewards(self, episodes: EpisodeBatch, mask: np.ndarray) -> np.ndarray:
         """``(n, T)`` the episodes' rewards under the target's reward function (zero on padded steps)."""

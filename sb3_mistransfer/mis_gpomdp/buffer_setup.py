@@ -7,7 +7,6 @@ task (exact or estimated, with the pseudo-likelihood of deterministic dynamics) 
 """
 
 import os
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -17,6 +16,7 @@ import numpy as np
 
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.transitions import TransitionModel
+from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.mis_gpomdp.config import check_sources, check_vec_normalize
 from sb3_mistransfer.mis_gpomdp.target import TargetTask, describe_target
@@ -62,13 +62,12 @@ def source_datasets(model: "MISGPOMDP") -> list[TrajectoryDataset]:
     if sources is None:
         return []
     if not model.is_transfer:
-        warnings.warn(f"estimator {model.estimator} uses only the last target batch: the sources are ignored", stacklevel=3)
+        warn_user(f"estimator {model.estimator} uses only the last target batch: the sources are ignored")
         return []
     if len(sources) == 0:
-        warnings.warn(
+        warn_user(
             "sources is an empty dataset: no source data is transferred, the run is plain sample reuse of the "
             "learner's own batches",
-            stacklevel=3,
         )
         return []
     check_sources(model, sources)
@@ -173,10 +172,9 @@ def build_learner_data(model: "MISGPOMDP", datasets: list[TrajectoryDataset]) ->
         other_envs = sorted({c.env_id for c in dataset.components} - {target.env_id})
         if other_envs:
             # Legitimate (e.g. LQR-v0 data for LQG1D-v0) when spaces and rewards agree, but worth a word.
-            warnings.warn(
+            warn_user(
                 f"sources come from {other_envs}, not the target {target.env_id}: their densities use their own "
                 "models and their rewards are re-scored with the target's reward_fn",
-                stacklevel=4,
             )
         buffer.add_dataset(dataset)
     if estimator is not None and not estimator.fixed and estimator.update(buffer):

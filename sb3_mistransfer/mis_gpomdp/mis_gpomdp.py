@@ -4,7 +4,6 @@ import io
 import math
 import os
 import pathlib
-import warnings
 from collections.abc import Callable, Iterable
 from typing import Any, ClassVar, TypeVar
 
@@ -25,6 +24,7 @@ from sb3_mistransfer.common.distributions import declared_policy_features, with_
 from sb3_mistransfer.common.lean_vec_env import wrap_env
 from sb3_mistransfer.common.seeding import RunSeeds
 from sb3_mistransfer.common.transitions import TransitionModel, env_actions
+from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
 from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.buffer_setup import build_learner_data, model_choice, source_datasets
@@ -306,7 +306,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self.target_model_estimator: ModelEstimator | None = None
         self._estimated_source_models: dict[str, TransitionModel] = {}
         if self.env is not None:
-            self._warn_if_saved_data_is_left_out(stacklevel=4)  # (through load())
+            self._warn_if_saved_data_is_left_out()
             self._build_buffer(source_datasets(self))
         if saved_streams is not None:
             self._pending_streams = saved_streams
@@ -407,7 +407,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._mid_episode = None
         if self.trajectory_buffer is None:
             # Built without an env (e.g. ``load(path, sources=...)`` without env): the sources were not added yet.
-            self._warn_if_saved_data_is_left_out(stacklevel=3)
+            self._warn_if_saved_data_is_left_out()
             self._build_buffer(source_datasets(self))
             return
         target = describe_target(self.env, self.horizon)  # type: ignore[arg-type]
@@ -416,20 +416,17 @@ class MISGPOMDP(OnPolicyAlgorithm):
         elif target.key != self.trajectory_buffer.target_key or self.trajectory_buffer.horizon != target.horizon:
             self._build_buffer([self.dataset()] if self.dataset_size() else [])
 
-    def _warn_if_saved_data_is_left_out(self, stacklevel: int) -> None:
+    def _warn_if_saved_data_is_left_out(self) -> None:
         """
         A loaded model builds its buffer from ``sources`` only: the zip holds no trajectories. Say so when the saved
         model held some that a transfer estimator would have reused and no ``sources`` were given.
-
-        :param stacklevel: the warning's, so that it points at the user's ``load`` or ``set_env`` call
         """
         if self.sources is None and self._saved_dataset_size > 0 and self.is_transfer:
-            warnings.warn(
+            warn_user(
                 f"the saved model held {self._saved_dataset_size} trajectories (sources and past target batches), which "
                 "its zip does not contain, and no sources were given: this model starts from an empty buffer. To go "
                 "on with them, save them with model.save_dataset(file) and load with "
                 "MISGPOMDP.load(path, env=..., sources=file), or call model.load_dataset(file)",
-                stacklevel=stacklevel,
             )
 
     # -- data ---------------------------------------------------------------------------------------------------
@@ -532,10 +529,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
             weights = self._weights()
         requested = adaptive_batch_size(self.estimator_settings, weights, self.n_min, self.ess_min)
         if requested > self.max_batch_episodes:
-            warnings.warn(
+            warn_user(
                 f"the ESS rule asks for more than max_batch_episodes={self.max_batch_episodes} episodes per batch "
                 f"(ess_min={self.ess_min}); batches are capped at {self.max_batch_episodes}",
-                stacklevel=2,
             )
             requested = self.max_batch_episodes
         if self._budget_steps is not None and self.trajectory_buffer is not None:

@@ -3,10 +3,10 @@ Exact resume: the state of every random stream of a run, saved in the model's zi
 (the action sampler, the action space, the model estimator, each sub-env's ``np_random``).
 """
 
-import warnings
 from typing import TYPE_CHECKING, Any
 
 from sb3_mistransfer.common.seeding import env_stream_states, generator_from_state, generator_state, restore_env_streams
+from sb3_mistransfer.common.user_warnings import warn_user
 
 if TYPE_CHECKING:
     from sb3_mistransfer.mis_gpomdp.mis_gpomdp import MISGPOMDP
@@ -59,12 +59,11 @@ def restore_streams(model: "MISGPOMDP", reset_num_timesteps: bool | None = None)
         # An uninterrupted run would go on from the observations of those automatic resets, without a reset.
         states = pending.get("envs_at_episode_start")
     if states is None or not restore_env_streams(model.env, states):
-        warnings.warn(
+        warn_user(
             f"the random streams of the env ({type(model.env).__name__}) could not be restored from the saved "
             "model (saved without an env, a different number of sub-envs, or a VecEnv that does not expose "
             "them): the env is seeded afresh from the run's seed, and learning does not continue exactly as the "
             "uninterrupted run would",
-            stacklevel=3,
         )
         if model.seed is not None:
             model.env.seed(model._seeds.integer("envs"))

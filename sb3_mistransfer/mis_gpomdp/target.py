@@ -1,6 +1,5 @@
 """What a learner needs to know about its target task, read once from the (first) environment."""
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -14,6 +13,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from sb3_mistransfer.common.tasks import task_parameters, warn_unknown_task
 from sb3_mistransfer.common.trajectory_storage import RewardFn
 from sb3_mistransfer.common.transitions import TransitionModel
+from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import task_key
 
 #: horizon of an env without any episode limit (it is wrapped in ``TimeLimit(env, DEFAULT_HORIZON)``, with a warning)
@@ -59,11 +59,10 @@ def with_default_time_limit(env: gym.Env) -> gym.Env:
     if declared is not None:
         return _add_time_limit(env, declared)
     name = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
-    warnings.warn(
+    warn_user(
         f"{name} has no episode limit (no TimeLimit wrapper, no spec.max_episode_steps): its episodes are truncated "
         f"after DEFAULT_HORIZON={DEFAULT_HORIZON} steps; wrap it in gymnasium.wrappers.TimeLimit(env, T) (or register "
         "it with max_episode_steps) to choose the horizon",
-        stacklevel=4,
     )
     return _add_time_limit(env, DEFAULT_HORIZON)
 
@@ -175,10 +174,9 @@ def describe_target(env: VecEnv, horizon: int | None) -> TargetTask:
     if horizon is None:
         horizon = limit if limit is not None else _env_attr(env, "horizon")
     if horizon is None:
-        warnings.warn(
+        warn_user(
             f"{env_id} has no episode limit: MISGPOMDP uses DEFAULT_HORIZON={DEFAULT_HORIZON} (episodes still running "
             "then are cut there and their remaining steps skipped); pass horizon=T or wrap the env in TimeLimit",
-            stacklevel=4,
         )
         horizon = DEFAULT_HORIZON
     if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:

@@ -30,11 +30,12 @@ The rule (``pseudo_likelihood_std="auto"``, the default):
 One :class:`DeterministicDynamicsWarning` per run says what was detected and which scale is used.
 """
 
-import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+
+from sb3_mistransfer.common.user_warnings import warn_user
 
 #: a fitted noise std below this fraction of the spread of a coordinate's change counts as (near-)deterministic
 NEAR_DETERMINISTIC_RATIO = 0.01
@@ -171,7 +172,7 @@ class PseudoLikelihood:
             else "its exact model is deterministic"
         )
         rule = "the standard deviation of each coordinate's one-step change" if self.automatic else "pseudo_likelihood_std"
-        warnings.warn(
+        warn_user(
             f"{self.env_id}: the transitions are (near-)deterministic in observation coordinates {coords} for {what} "
             f"({found}). A density ratio of deterministic transitions is 0/0, so every model of this run weights "
             f"transitions with a Gaussian pseudo-likelihood N(s'; f(s, a), sigma^2), sigma = "
@@ -179,7 +180,6 @@ class PseudoLikelihood:
             "importance weights are then finite but biased. Set pseudo_likelihood_std=<std, or one per observation "
             "coordinate> to choose the scale (wider: more transfer between tasks, more bias), or None to turn it off.",
             DeterministicDynamicsWarning,
-            stacklevel=2,
         )
         return self.scale
 

@@ -5,6 +5,7 @@ from sb3_mistransfer.estimators.control_variates import (
     cv_gradient,
     effective_folds,
     fit_residual_means,
+    fit_shared_design_residual_means,
     pdcv_gradient,
 )
 from sb3_mistransfer.estimators.ess import (
@@ -45,6 +46,7 @@ __all__ = [
     "effective_folds",
     "effective_sample_size",
     "fit_residual_means",
+    "fit_shared_design_residual_means",
     "gpomdp_gradient",
     "log_balance_weights",
     "mixture_control_variates",

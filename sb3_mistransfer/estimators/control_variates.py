@@ -185,6 +185,83 @@ def fit_residual_means(
     return fit_residuals(targets, design, component, alpha, fit, n_folds)[0]
 
 
+def _held_out_means(residuals: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Per-component means of residuals ``(..., m)`` recombined with ``alpha_j`` (the mixture q_alpha): ``(...)``."""
+    n_components = alpha.shape[0]
+    counts = np.bincount(component, minlength=n_components)
+    present = np.flatnonzero(counts > 0)
+    sums = np.stack([residuals[..., component == j].sum(axis=-1) for j in present], axis=-1)
+    return (sums / counts[present]) @ alpha[present]
+
+
+def fit_shared_design_residual_means(
+    targets: np.ndarray,
+    shared: np.ndarray,
+    own: np.ndarray,
+    component: np.ndarray,
+    alpha: np.ndarray,
+    fit: CVFit = "crossfit",
+    n_folds: int = 5,
+) -> np.ndarray:
+    """
+    :func:`fit_residual_means` of problems whose designs share all columns but one: problem ``(b, e)`` regresses
+    ``targets[b, e]`` on ``[shared[b], own[b, e]]``. The shared columns are projected out once per ``b`` and fold
+    (Frisch-Waugh-Lovell), so the cost does not grow with the number ``E`` of problems that share them; the
+    coefficients are the same minimum-norm solutions (columns scaled to unit norm on the fitting rows, singular
+    values below ``1e-10`` of the largest dropped).
+
+    :param targets: ``(B, E, n)``
+    :param shared: ``(B, n, K)`` the columns shared by the ``E`` problems of each ``b``
+    :param own: ``(B, E, n)`` each problem's own column
+    :param component: component index per trajectory ``(n,)``
+    :param alpha: component proportions ``(M,)``
+    :param fit: ``"crossfit"`` (unbiased) or ``"insample"``
+    :param n_folds: requested folds for cross-fitting
+    :return: ``(B, E)`` estimates
+    """
+    n = targets.shape[-1]
+    if n == 0:
+        raise ValueError("cannot estimate a gradient from zero trajectories")
+    if fit == "insample":
+        splits = [(np.ones(n, dtype=bool), np.ones(n, dtype=bool))]
+    elif fit == "crossfit":
+        folds_used = effective_folds(component, n_folds)
+        folds = component_folds(component, folds_used)
+        splits = [(folds != fold, folds == fold) for fold in range(folds_used)]
+    else:
+        raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
+    estimate = np.zeros(targets.shape[:2])
+    for fitting, held_out in splits:
+        psi = shared[:, fitting]  # (B, m, K)
+        norms = np.sqrt(np.einsum("bmk,bmk->bk", psi, psi))
+        scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
+        # The shared columns' SVD (unit-norm scaling) with np.linalg.pinv's cutoff: basis u of their span, and
+        # 1 / s on it (0 on the dropped directions)
+        u, singular, vt = np.linalg.svd(psi * scale[:, None, :], full_matrices=False)
+        largest = singular.max(axis=1, initial=0.0)
+        kept = singular > _RELATIVE_RANK_TOLERANCE * largest[:, None]
+        u = u * kept[:, None, :]
+        inverse = np.divide(1.0, singular, out=np.zeros_like(singular), where=kept)
+        z, y = own[:, :, fitting], targets[:, :, fitting]
+        z_u, y_u = z @ u, y @ u  # (B, E, K) coordinates in the shared span
+        z_rest = z - z_u @ u.transpose(0, 2, 1)
+        y_rest = y - y_u @ u.transpose(0, 2, 1)
+        zz = np.sum(z_rest * z_rest, axis=2)
+        # z's direction outside the shared columns, in unit-norm scaling, against the solver's rank cutoff
+        cutoff = _RELATIVE_RANK_TOLERANCE * np.maximum(largest, 1.0)
+        independent = zz > cutoff[:, None] ** 2 * np.sum(z * z, axis=2)
+        own_coef = np.where(independent, np.sum(z_rest * y_rest, axis=2) / np.where(independent, zz, 1.0), 0.0)
+        # the shared columns' coefficients pinv(psi) (y - own_coef z), back in the unscaled columns: (B, E, K)
+        shared_coef = (((y_u - own_coef[:, :, None] * z_u) * inverse[:, None, :]) @ vt) * scale[:, None, :]
+        residuals = (
+            targets[:, :, held_out]
+            - own_coef[:, :, None] * own[:, :, held_out]
+            - shared_coef @ shared[:, held_out].transpose(0, 2, 1)
+        )
+        estimate += _held_out_means(residuals, component[held_out], alpha)
+    return estimate / len(splits)
+
+
 def cv_gradient(
     weights: np.ndarray,
     score_sums: np.ndarray,
@@ -215,8 +292,7 @@ def cv_gradient(
     weighted_scores = (weights[:, None] * score_sums).T  # (d, n)
     targets = weighted_scores * returns[None, :]
     psi = drop_dependent_column(cv_columns, alpha_groups)
-    design = np.concatenate([np.broadcast_to(psi, (targets.shape[0], *psi.shape)), weighted_scores[:, :, None]], axis=2)
-    return fit_residual_means(targets, design, component, alpha, fit, n_folds)
+    return fit_shared_design_residual_means(targets[None], psi[None], weighted_scores[None], component, alpha, fit, n_folds)[0]
 
 
 def pdcv_gradient(
@@ -248,14 +324,11 @@ def pdcv_gradient(
     :param n_folds: folds for cross-fitting
     :return: gradient estimate ``(d,)``
     """
-    n, horizon, dim = cumulative_scores.shape
     weighted_scores = weights[:, :, None] * cumulative_scores  # (n, T, d)
     targets = weighted_scores * discounted_rewards[:, :, None]
     psi = drop_dependent_column(cv_columns, alpha_groups)  # (n, T, K')
-    # Problems indexed by (t, d): targets (T*d, n), design (T*d, n, K'+1).
-    targets_b = targets.transpose(1, 2, 0).reshape(horizon * dim, n)
-    psi_b = np.broadcast_to(psi.transpose(1, 0, 2)[:, None], (horizon, dim, n, psi.shape[2]))
-    baseline_b = weighted_scores.transpose(1, 2, 0)[..., None]
-    design = np.concatenate([psi_b, baseline_b], axis=3).reshape(horizon * dim, n, psi.shape[2] + 1)
-    per_problem = fit_residual_means(targets_b, design, component, alpha, fit, n_folds)
-    return per_problem.reshape(horizon, dim).sum(axis=0)
+    # Problems indexed by (t, d), sharing the control variates of step t: targets and own columns (T, d, n).
+    per_problem = fit_shared_design_residual_means(
+        targets.transpose(1, 2, 0), psi.transpose(1, 0, 2), weighted_scores.transpose(1, 2, 0), component, alpha, fit, n_folds
+    )
+    return per_problem.sum(axis=0)

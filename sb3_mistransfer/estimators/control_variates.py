@@ -185,6 +185,11 @@ def fit_residual_means(
     return fit_residuals(targets, design, component, alpha, fit, n_folds)[0]
 
 
+#: below this many problems per block of shared columns, the general solver is faster (measured: 0.4x at one, 0.9x
+#: at two, 1.2-1.8x at four problems; ``benchmarks/dense_control_variates.py``)
+SHARED_DESIGN_MIN_PROBLEMS = 3
+
+
 def _held_out_means(residuals: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """Per-component means of residuals ``(..., m)`` recombined with ``alpha_j`` (the mixture q_alpha): ``(...)``."""
     n_components = alpha.shape[0]
@@ -206,9 +211,10 @@ def fit_shared_design_residual_means(
     """
     :func:`fit_residual_means` of problems whose designs share all columns but one: problem ``(b, e)`` regresses
     ``targets[b, e]`` on ``[shared[b], own[b, e]]``. The shared columns are projected out once per ``b`` and fold
-    (Frisch-Waugh-Lovell), so the cost does not grow with the number ``E`` of problems that share them; the
+    (Frisch-Waugh-Lovell), so the factorisations do not grow with the number ``E`` of problems that share them; the
     coefficients are the same minimum-norm solutions (columns scaled to unit norm on the fitting rows, singular
-    values below ``1e-10`` of the largest dropped).
+    values below ``1e-10`` of the largest dropped). With fewer than :data:`SHARED_DESIGN_MIN_PROBLEMS` problems per
+    block the general solver (:func:`fit_residual_means`) runs instead.
 
     :param targets: ``(B, E, n)``
     :param shared: ``(B, n, K)`` the columns shared by the ``E`` problems of each ``b``
@@ -222,6 +228,13 @@ def fit_shared_design_residual_means(
     n = targets.shape[-1]
     if n == 0:
         raise ValueError("cannot estimate a gradient from zero trajectories")
+    batches, problems = targets.shape[:2]
+    if problems < SHARED_DESIGN_MIN_PROBLEMS:
+        design = np.concatenate([np.broadcast_to(shared[:, None], (batches, problems, *shared.shape[1:])), own[..., None]], 3)
+        general = fit_residual_means(
+            targets.reshape(-1, n), design.reshape(batches * problems, n, -1), component, alpha, fit, n_folds
+        )
+        return general.reshape(batches, problems)
     if fit == "insample":
         splits = [(np.ones(n, dtype=bool), np.ones(n, dtype=bool))]
     elif fit == "crossfit":

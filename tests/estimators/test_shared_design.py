@@ -62,3 +62,15 @@ def test_bad_fits_and_empty_data_are_refused() -> None:
         fit_shared_design_residual_means(targets, shared, own, component, alpha, "bogus")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="zero trajectories"):
         fit_shared_design_residual_means(targets[..., :0], shared[:, :0], own[..., :0], component[:0], alpha)
+
+
+@pytest.mark.parametrize("problems", [1, 2])
+def test_few_problems_per_block_use_the_general_solver(problems: int) -> None:
+    targets, shared, own, component, alpha = problem(3, "none")
+    targets, own = targets[:, :problems], own[:, :problems]
+    batches, _, n = targets.shape
+    full = np.concatenate([np.broadcast_to(shared[:, None], (batches, problems, *shared.shape[1:])), own[..., None]], axis=3)
+    general = fit_residual_means(targets.reshape(-1, n), full.reshape(batches * problems, n, -1), component, alpha)
+    np.testing.assert_array_equal(
+        fit_shared_design_residual_means(targets, shared, own, component, alpha), general.reshape(batches, -1)
+    )

@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sb3_mistransfer.common.validation import positive_int
+
 if TYPE_CHECKING:
     from sb3_mistransfer.common.trajectory_storage import StoredComponent
 
@@ -53,21 +55,7 @@ def validate_cap(max_trajectories: Any, max_components: Any) -> tuple[int | None
     :return: the caps as ints (or ``None``)
     :raises ValueError: for a cap that is not a positive integer
     """
-    caps: list[int | None] = []
-    for name, value in (("max_trajectories", max_trajectories), ("max_components", max_components)):
-        if value is None:
-            caps.append(None)
-            continue
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, (int, float, np.integer, np.floating))
-            or not np.isfinite(value)
-            or value != int(value)
-            or value < 1
-        ):
-            raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
-        caps.append(int(value))
-    return caps[0], caps[1]
+    return positive_int("max_trajectories", max_trajectories, True), positive_int("max_components", max_components, True)
 
 
 def components_to_evict(

@@ -111,6 +111,15 @@ def drop_dependent_column(cv_columns: np.ndarray, alpha_groups: np.ndarray) -> n
     return cv_columns[..., keep]
 
 
+def _held_out_means(residuals: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Per-component means of residuals ``(..., m)`` recombined with ``alpha_j`` (the mixture q_alpha): ``(...)``."""
+    n_components = alpha.shape[0]
+    counts = np.bincount(component, minlength=n_components)
+    present = np.flatnonzero(counts > 0)
+    sums = np.stack([residuals[..., component == j].sum(axis=-1) for j in present], axis=-1)
+    return (sums / counts[present]) @ alpha[present]
+
+
 def fit_residuals(
     targets: np.ndarray,
     design: np.ndarray,
@@ -142,7 +151,6 @@ def fit_residuals(
         raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
     folds_used = effective_folds(component, n_folds)
     folds = component_folds(component, folds_used)
-    n_components = alpha.shape[0]
     estimate = np.zeros(targets.shape[0])
     residuals = np.empty_like(targets)
     blocks = [_qr_factor(targets[:, folds == fold], design[:, folds == fold]) for fold in range(folds_used)]
@@ -153,13 +161,7 @@ def fit_residuals(
         beta = _solve_factored([b[0] for b in train_blocks], [b[1] for b in train_blocks], squared_norms)
         held_residuals = targets[:, held_out] - np.einsum("bnp,bp->bn", design[:, held_out], beta)
         residuals[:, held_out] = held_residuals
-        held_component = component[held_out]
-        # Per-component means of the held-out residuals, recombined with alpha_j (the mixture q_alpha).
-        sums = np.zeros((targets.shape[0], n_components))
-        np.add.at(sums.T, held_component, held_residuals.T)
-        counts = np.bincount(held_component, minlength=n_components)
-        present = counts > 0
-        estimate += (sums[:, present] / counts[present]) @ alpha[present]
+        estimate += _held_out_means(held_residuals, component[held_out], alpha)
     return estimate / folds_used, residuals
 
 
@@ -188,15 +190,6 @@ def fit_residual_means(
 #: below this many problems per block of shared columns, the general solver is faster (measured: 0.4x at one, 0.9x
 #: at two, 1.2-1.8x at four problems; ``benchmarks/dense_control_variates.py``)
 SHARED_DESIGN_MIN_PROBLEMS = 3
-
-
-def _held_out_means(residuals: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Per-component means of residuals ``(..., m)`` recombined with ``alpha_j`` (the mixture q_alpha): ``(...)``."""
-    n_components = alpha.shape[0]
-    counts = np.bincount(component, minlength=n_components)
-    present = np.flatnonzero(counts > 0)
-    sums = np.stack([residuals[..., component == j].sum(axis=-1) for j in present], axis=-1)
-    return (sums / counts[present]) @ alpha[present]
 
 
 def fit_shared_design_residual_means(

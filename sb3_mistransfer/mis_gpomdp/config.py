@@ -8,6 +8,7 @@ from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_mistransfer.common.eviction import validate_cap
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
+from sb3_mistransfer.common.validation import positive_int
 from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS, ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.offline import offline_settings
 from sb3_mistransfer.models import make_model_estimator
@@ -80,15 +81,9 @@ def normalize_estimator(name: str) -> str:
 
 
 def _positive_int(name: str, value: Any) -> int:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, float, np.integer, np.floating))
-        or not np.isfinite(value)
-        or value != int(value)
-        or value < 1
-    ):
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
+    checked = positive_int(name, value)
+    assert checked is not None
+    return checked
 
 
 def _finite_number(value: Any) -> bool:

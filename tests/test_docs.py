@@ -20,14 +20,20 @@ An HTML comment on the line right above a block's opening fence (blank lines bet
   blocks that use their output). The slow run runs every block of the page that is not skipped, in order.
 
 A failure names the page, the block's number and line and shows the block and the end of its output.
+
+A Python block that calls ``learn()`` either shows learning, and then :data:`LEARNING_CHECKS` reads what it prints
+and asserts that it learned (a block that runs but does not learn fails), or shows a mechanism, and then
+:data:`SHOWS_A_MECHANISM` says which; a new such block in neither fails :func:`test_every_learning_block_is_checked`.
 """
 
 import os
 import re
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -130,7 +136,7 @@ def _tail(text: str, lines: int = 40) -> str:
     return "\n".join(text.splitlines()[-lines:])
 
 
-def run_block(block: Block, folder: Path, environment: dict[str, str]) -> None:
+def run_block(block: Block, folder: Path, environment: dict[str, str]) -> str:
     if block.language in PYTHON_LANGUAGES:
         script = folder / f"block_{block.index}.py"
         script.write_text(block.text)
@@ -148,6 +154,59 @@ def run_block(block: Block, folder: Path, environment: dict[str, str]) -> None:
             f"{block.describe()} failed with exit code {done.returncode}:\n{block.text}\n"
             f"--- stdout (end) ---\n{_tail(done.stdout)}\n--- stderr (end) ---\n{_tail(done.stderr)}"
         )
+    return done.stdout
+
+
+# -- examples that show learning must learn -----------------------------------------------------------------------
+
+
+def _number_after(label: str, output: str) -> float:
+    match = re.search(re.escape(label) + r"\s*(-?\d+(?:\.\d+)?)", output)
+    assert match is not None, f"the example's output has no {label!r} followed by a number:\n{_tail(output)}"
+    return float(match.group(1))
+
+
+def check_lqg_distance(output: str) -> None:
+    """The LQG examples start 0.515 from K* (theta = -0.1): they must end at least halfway there."""
+    distance = _number_after("|theta - K*| =", output)
+    assert distance < 0.5 * 0.515, f"the example did not learn: |theta - K*| = {distance} (0.515 at the start)"
+
+
+def check_return_gain(output: str) -> None:
+    """Fresh-episode returns before and after learning: the learned policy must be clearly better (+50%)."""
+    before, after = _number_after("fresh episodes:", output), _number_after("before learning,", output)
+    assert after > 1.5 * before, f"the example did not learn: mean return {before} before, {after} after"
+
+
+#: (page, text of the block) -> a check of what the block prints
+LEARNING_CHECKS: dict[tuple[str, str], Callable[[str], None]] = {
+    ("README.md", "model.learn(total_timesteps=10_000, progress_bar=True)"): check_lqg_distance,
+    ("docs/mis_gpomdp.md", "model.learn(total_timesteps=20_000, progress_bar=True)"): check_lqg_distance,
+    ("docs/mis_gpomdp.md", '    policy_kwargs={"net_arch": [16, 16]},'): check_return_gain,
+    ("docs/envs.md", "model.learn(20_000)"): check_return_gain,
+}
+
+#: (page, text of the block) -> what the block shows instead of learning
+SHOWS_A_MECHANISM: dict[tuple[str, str], str] = {
+    ("docs/mis_gpomdp.md", "    model.learn(total_timesteps=2_000)"): "a SubprocVecEnv as the target env",
+    ("docs/mis_gpomdp.md", "loaded.learn(total_timesteps=300, reset_num_timesteps=False)  # the resumed run"): (
+        "bit-identical resume (asserted in the block)"
+    ),
+    (
+        "docs/mis_gpomdp.md",
+        "print(len(buffer), buffer.n_components, buffer.n_evicted_trajectories)  # at most 100 and 20; evicted so far",
+    ): ("the eviction of stored components"),
+    ("docs/model_estimators.md", "model.learn(total_timesteps=400)"): "the discrete model estimator's posterior",
+    ("docs/model_estimators.md", "model.learn(total_timesteps=20_000)  # 100 target episodes of 200 steps"): (
+        "estimated target and source models on a gymnasium env (a linear policy does not learn the pendulum)"
+    ),
+}
+
+
+def _key_of(block: Block, table: dict[tuple[str, str], Any]) -> tuple[str, str] | None:
+    keys = [key for key in table if key[0] == _page_id(block.page) and key[1] in block.text]
+    assert len(keys) <= 1, f"{block.describe()} matches several entries: {keys}"
+    return keys[0] if keys else None
 
 
 def run_page(page: Path, folder: Path, include_slow: bool) -> list[Block]:
@@ -156,7 +215,10 @@ def run_page(page: Path, folder: Path, include_slow: bool) -> list[Block]:
     for block in blocks_of(page):
         if not block.runnable or block.skipped or (block.slow and not include_slow):
             continue
-        run_block(block, folder, environment)
+        output = run_block(block, folder, environment)
+        key = _key_of(block, LEARNING_CHECKS)
+        if key is not None:
+            LEARNING_CHECKS[key](output)
         ran.append(block)
     return ran
 
@@ -215,3 +277,42 @@ def test_quick_blocks_run_as_written(page: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize("page", PAGES, ids=_page_id)
 def test_every_block_runs_as_written(page: Path, tmp_path: Path) -> None:
     run_page(page, tmp_path, include_slow=True)
+
+
+def _learning_blocks() -> list[Block]:
+    return [
+        b
+        for page in PAGES
+        for b in blocks_of(page)
+        if b.language in PYTHON_LANGUAGES and not b.skipped and ".learn(" in b.text
+    ]
+
+
+def test_every_learning_block_is_checked() -> None:
+    """A block calling ``learn()`` is either checked to learn or says which mechanism it shows: never neither."""
+    unclassified, both = [], []
+    for block in _learning_blocks():
+        learning, mechanism = _key_of(block, LEARNING_CHECKS), _key_of(block, SHOWS_A_MECHANISM)
+        if learning is None and mechanism is None:
+            unclassified.append(block.describe())
+        if learning is not None and mechanism is not None:
+            both.append(block.describe())
+    assert not unclassified, "blocks that call learn() with no learning check: " + ", ".join(unclassified)
+    assert not both, "blocks both checked and called a mechanism: " + ", ".join(both)
+    used = {
+        key for block in _learning_blocks() for key in (_key_of(block, LEARNING_CHECKS), _key_of(block, SHOWS_A_MECHANISM))
+    }
+    stale = (set(LEARNING_CHECKS) | set(SHOWS_A_MECHANISM)) - used
+    assert not stale, f"entries that match no block (edit them with the block): {sorted(stale)}"
+
+
+@pytest.mark.parametrize(
+    ("check", "statue"),
+    [
+        (check_lqg_distance, "gain -0.101, optimum K* -0.615: |theta - K*| = 0.514 (0.515 at the start)"),
+        (check_return_gain, "mean return on 20 fresh episodes: 39.5 before learning, 41.0 after (200 at most)"),
+    ],
+)
+def test_the_learning_checks_reject_a_learner_that_did_not_move(check: Callable[[str], None], statue: str) -> None:
+    with pytest.raises(AssertionError, match="did not learn"):
+        check(statue)

@@ -39,6 +39,7 @@ from sb3_mistransfer.common.behaviour_check import (
     categorical_likelihood_test,
     gaussian_residual_test,
 )
+from sb3_mistransfer.common.tasks import first_env_attr
 
 # The paper's policy variance sigma_pi^2 = 0.1.
 PAPER_LOG_STD = 0.5 * math.log(0.1)
@@ -753,12 +754,7 @@ def declared_policy_features(env: Any) -> Mapping[str, Any] | None:
     :param env: a gymnasium env (read through its wrappers) or a VecEnv (its first sub-env)
     :return: the env's ``policy_features`` declaration, or None
     """
-    try:
-        if hasattr(env, "get_attr"):  # a VecEnv
-            return env.get_attr("policy_features", indices=[0])[0]
-        return env.get_wrapper_attr("policy_features")
-    except AttributeError:
-        return None
+    return first_env_attr(env, "policy_features")
 
 
 def with_declared_features(

@@ -100,6 +100,27 @@ def _wrapper_attr(env: gym.Env, name: str) -> Any:
         return None
 
 
+def first_env_attr(env: Any, name: str, default: Any = None) -> Any:
+    """
+    An attribute the env may or may not have, read through its wrappers: of a gymnasium env, or of a VecEnv's first
+    sub-env. ``has_attr`` asks first, because a missing attribute in ``get_attr`` kills a ``SubprocVecEnv``'s worker.
+
+    :param env: a gymnasium env or an SB3 VecEnv (in-process or subprocess)
+    :param name: attribute name
+    :param default: returned when the env has no such attribute
+    :return: the attribute's value or ``default``
+    """
+    if not hasattr(env, "get_attr"):
+        value = _wrapper_attr(env, name)
+        return default if value is None else value
+    if not env.has_attr(name):
+        return default
+    try:
+        return env.get_attr(name, indices=[0])[0]
+    except AttributeError:  # sub-envs that differ: only some have it
+        return default
+
+
 def warn_unknown_task(name: str) -> None:
     """Warn that an env's task parameters cannot be read (no ``gym.make`` spec, no ``task`` attribute)."""
     warn_user(
@@ -113,4 +134,4 @@ def describe_task(env_id: str, task: Mapping[str, Any]) -> str:
     return f"{env_id} {dict(task)}"
 
 
-__all__ = ["NON_TASK_KWARGS", "describe_task", "env_identity", "task_parameters", "warn_unknown_task"]
+__all__ = ["NON_TASK_KWARGS", "describe_task", "env_identity", "first_env_attr", "task_parameters", "warn_unknown_task"]

@@ -10,7 +10,7 @@ from gymnasium.wrappers import TimeLimit
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-from sb3_mistransfer.common.tasks import task_parameters, warn_unknown_task
+from sb3_mistransfer.common.tasks import first_env_attr, task_parameters, warn_unknown_task
 from sb3_mistransfer.common.trajectory_storage import RewardFn
 from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.common.user_warnings import warn_user
@@ -139,22 +139,15 @@ class TargetTask:
     is_terminal: Callable[[np.ndarray], np.ndarray] | None = None
 
 
-def _env_attr(env: VecEnv, name: str, default: Any = None) -> Any:
-    try:
-        return env.get_attr(name, indices=[0])[0]
-    except AttributeError:
-        return default
-
-
 def _vec_episode_limit(env: VecEnv) -> int | None:
     """The episode limit of the first sub-env: read from its wrapper chain in-process, else through ``get_attr``."""
     base = env.unwrapped if isinstance(env, VecEnvWrapper) else env
     if isinstance(base, DummyVecEnv):
         return episode_limit(base.envs[0])
-    spec = _env_attr(env, "spec")
+    spec = first_env_attr(env, "spec")
     limit = spec.max_episode_steps if spec is not None else None
     if limit is None or limit <= 0:
-        limit = _env_attr(env, "_max_episode_steps")  # the outermost TimeLimit of a sub-env in another process
+        limit = first_env_attr(env, "_max_episode_steps")  # the outermost TimeLimit of a sub-env in another process
     return int(limit) if limit is not None else None
 
 
@@ -168,11 +161,11 @@ def describe_target(env: VecEnv, horizon: int | None) -> TargetTask:
     :param horizon: the user's horizon, or None to read the env's time limit
     :return: the target description
     """
-    spec = _env_attr(env, "spec")
-    env_id = spec.id if spec is not None else type(_env_attr(env, "unwrapped")).__name__
+    spec = first_env_attr(env, "spec")
+    env_id = spec.id if spec is not None else type(first_env_attr(env, "unwrapped")).__name__
     limit = _vec_episode_limit(env)
     if horizon is None:
-        horizon = limit if limit is not None else _env_attr(env, "horizon")
+        horizon = limit if limit is not None else first_env_attr(env, "horizon")
     if horizon is None:
         warn_user(
             f"{env_id} has no episode limit: MISGPOMDP uses DEFAULT_HORIZON={DEFAULT_HORIZON} (episodes still running "
@@ -184,20 +177,20 @@ def describe_target(env: VecEnv, horizon: int | None) -> TargetTask:
     horizon = int(horizon)
     if limit is not None and horizon > limit:
         raise ValueError(f"horizon {horizon} exceeds the env's time limit {limit}")
-    task_attribute = _env_attr(env, "task")
+    task_attribute = first_env_attr(env, "task")
     if spec is None and not task_attribute:
         warn_unknown_task(env_id)
     task = task_parameters(spec, task_attribute)
-    coordinates = _env_attr(env, "stochastic_coordinates")
+    coordinates = first_env_attr(env, "stochastic_coordinates")
     return TargetTask(
         env_id=env_id,
         task=task,
         key=task_key(env_id, task),
         horizon=horizon,
-        model=_env_attr(env, "transition_model"),
-        reward_fn=_env_attr(env, "reward_fn"),
-        gamma=_env_attr(env, "gamma"),
+        model=first_env_attr(env, "transition_model"),
+        reward_fn=first_env_attr(env, "reward_fn"),
+        gamma=first_env_attr(env, "gamma"),
         stochastic_coordinates=None if coordinates is None else tuple(int(i) for i in coordinates),
-        transition_noise=_env_attr(env, "transition_noise"),
-        is_terminal=_env_attr(env, "is_terminal"),
+        transition_noise=first_env_attr(env, "transition_noise"),
+        is_terminal=first_env_attr(env, "is_terminal"),
     )

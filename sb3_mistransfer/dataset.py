@@ -16,7 +16,7 @@ import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import gymnasium as gym
 import numpy as np
@@ -399,6 +399,16 @@ class TrajectoryDataset:
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_name(path.name + ".npz")
+        self.write(path)
+        return path
+
+    def write(self, destination: str | os.PathLike[str] | IO[bytes]) -> None:
+        """
+        Write the ``.npz`` archive to exactly ``destination``: a path (atomically, whatever its suffix, for callers
+        such as SB3's checkpoints that choose the file name) or a writable binary stream.
+
+        :param destination: file path or binary stream
+        """
         metadata = {
             "format": FORMAT_NAME,
             "format_version": FORMAT_VERSION,
@@ -409,17 +419,21 @@ class TrajectoryDataset:
         arrays["policy_params"] = np.concatenate([np.zeros(0), *(c.policy_params for c in self.components)])
         arrays["policy_param_offsets"] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         arrays["metadata"] = np.array(json.dumps(metadata))
-        atomic_write(path, lambda stream: np.savez_compressed(stream, **arrays))
-        return path
+        if isinstance(destination, (str, os.PathLike)):
+            atomic_write(Path(destination), lambda stream: np.savez_compressed(stream, **arrays))
+        else:
+            np.savez_compressed(destination, **arrays)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "TrajectoryDataset":
+    def load(cls, path: str | os.PathLike[str] | IO[bytes]) -> "TrajectoryDataset":
         """
-        Read a dataset written by :meth:`save` (no pickle is involved).
+        Read a dataset written by :meth:`save` or :meth:`write` (no pickle is involved).
 
-        :param path: the ``.npz`` file
+        :param path: the ``.npz`` file (``.npz`` may be left out of the name), or a readable binary stream of it
         :return: the dataset
         """
+        if not isinstance(path, (str, os.PathLike)):
+            return cls._read(path, "the stream")
         path = Path(path)
         if not path.exists() and path.suffix != ".npz" and path.with_name(path.name + ".npz").exists():
             path = path.with_name(path.name + ".npz")
@@ -430,15 +444,26 @@ class TrajectoryDataset:
             raise IsADirectoryError(
                 errno.EISDIR, f"{str(path)!r} is a folder, not a dataset file: {FILE_DESCRIPTION}", str(path)
             )
-        if not zipfile.is_zipfile(path):
+        return cls._read(path, str(path))
+
+    @classmethod
+    def _read(cls, source: Path | IO[bytes], path: str) -> "TrajectoryDataset":
+        """:param path: what to call ``source`` in messages"""
+        if not zipfile.is_zipfile(source):
             # np.load would try to unpickle it and advise allow_pickle=True: never do that with a dataset path
-            with open(path, "rb") as stream:
-                start = stream.read(16)
+            if isinstance(source, Path):
+                with open(source, "rb") as stream:
+                    start = stream.read(16)
+            else:
+                source.seek(0)
+                start = source.read(16)
             raise ValueError(
                 f"{path} is not a readable TrajectoryDataset archive (it starts with {start!r}): {FILE_DESCRIPTION}"
             )
+        if not isinstance(source, Path):
+            source.seek(0)
         try:
-            with np.load(path, allow_pickle=False) as archive:
+            with np.load(source, allow_pickle=False) as archive:
                 contents = {key: archive[key] for key in archive.files}
         except Exception as error:
             raise ValueError(f"{path} is not a readable TrajectoryDataset archive ({error}): {FILE_DESCRIPTION}") from error
@@ -514,7 +539,7 @@ def _episode_horizon(env: gym.Env) -> int:
     return int(horizon)
 
 
-def _component_params(path: Path, contents: Mapping[str, np.ndarray], n_components: int) -> list[np.ndarray]:
+def _component_params(path: str, contents: Mapping[str, np.ndarray], n_components: int) -> list[np.ndarray]:
     """The behaviour parameters of format 2: one flat array cut at ``policy_param_offsets``."""
     if "policy_params" not in contents or "policy_param_offsets" not in contents:
         raise ValueError(f"{path} is not a TrajectoryDataset archive: missing policy_params arrays; {FILE_DESCRIPTION}")

@@ -196,6 +196,7 @@ SHOWS_A_MECHANISM: dict[tuple[str, str], str] = {
         "docs/mis_gpomdp.md",
         "print(len(buffer), buffer.n_components, buffer.n_evicted_trajectories)  # at most 100 and 20; evicted so far",
     ): ("the eviction of stored components"),
+    ("docs/mis_gpomdp.md", "callback=CheckpointCallback(200"): "checkpoints that keep the trajectories",
     ("docs/model_estimators.md", "model.learn(total_timesteps=400)"): "the discrete model estimator's posterior",
     ("docs/model_estimators.md", "model.learn(total_timesteps=20_000)  # 100 target episodes of 200 steps"): (
         "estimated target and source models on a gymnasium env (a linear policy does not learn the pendulum)"

@@ -8,6 +8,7 @@ from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_mistransfer.common.eviction import validate_cap
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
+from sb3_mistransfer.common.spaces import check_source_spaces
 from sb3_mistransfer.common.validation import positive_int
 from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS, ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.offline import offline_settings
@@ -251,6 +252,7 @@ def check_sources(model: "MISGPOMDP", dataset: "TrajectoryDataset") -> None:
     :param model: the (validated) algorithm
     :param dataset: the source dataset
     """
+    check_source_spaces(((c.env_id, c.task) for c in dataset.components), model.observation_space, model.action_space)
     fewest = min_batch_episodes(model.estimator, model.cv_fit)
     if fewest > 1 and dataset.n_components:
         sizes = dataset.component_sizes

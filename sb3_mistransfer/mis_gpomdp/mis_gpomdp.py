@@ -10,7 +10,6 @@ from typing import Any, ClassVar, TypeVar
 import gymnasium as gym
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
@@ -23,6 +22,7 @@ from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.distributions import declared_policy_features, with_declared_features
 from sb3_mistransfer.common.lean_vec_env import wrap_env
 from sb3_mistransfer.common.seeding import RunSeeds
+from sb3_mistransfer.common.spaces import unsupported_spaces
 from sb3_mistransfer.common.transitions import TransitionModel, env_actions
 from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
@@ -227,8 +227,12 @@ class MISGPOMDP(OnPolicyAlgorithm):
             seed=seed,
             device=device,
             _init_setup_model=False,
-            supported_action_spaces=(spaces.Box, spaces.Discrete),
+            supported_action_spaces=None,  # checked below, with a message that says what is supported
         )
+        if self.env is not None:
+            problem = unsupported_spaces(self.observation_space, self.action_space)
+            if problem is not None:
+                raise ValueError(problem)
         self.sources = sources
         self.estimator = normalize_estimator(estimator)
         self.optimizer = optimizer
@@ -425,8 +429,9 @@ class MISGPOMDP(OnPolicyAlgorithm):
             warn_user(
                 f"the saved model held {self._saved_dataset_size} trajectories (sources and past target batches), which "
                 "its zip does not contain, and no sources were given: this model starts from an empty buffer. To go "
-                "on with them, save them with model.save_dataset(file) and load with "
-                "MISGPOMDP.load(path, env=..., sources=file), or call model.load_dataset(file)",
+                "on with them, save them with model.save_dataset(file) (or model.save_replay_buffer(file), which "
+                "CheckpointCallback(save_replay_buffer=True) calls) and load with MISGPOMDP.load(path, env=..., "
+                "sources=file), or call model.load_dataset(file) / model.load_replay_buffer(file)",
             )
 
     # -- data ---------------------------------------------------------------------------------------------------
@@ -460,6 +465,39 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if self.is_transfer:
             check_sources(self, dataset)
         self._build_buffer([dataset])
+
+    # -- the stored trajectories as SB3's replay buffer (CheckpointCallback, rl-zoo) ---------------------------
+
+    @property
+    def replay_buffer(self) -> TrajectoryBuffer | None:
+        """
+        The stored trajectories, under the name SB3's off-policy algorithms give their data: ``CheckpointCallback(
+        save_replay_buffer=True)`` and rl-zoo's ``--save-replay-buffer`` save it with :meth:`save_replay_buffer`.
+        ``None`` while nothing is stored.
+        """
+        return self.trajectory_buffer if self.dataset_size() else None
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """
+        SB3's ``save_replay_buffer``: every stored trajectory (sources and target batches) written to exactly
+        ``path`` (atomically; the file is the ``.npz`` archive of ``save_dataset``, whatever its suffix, never a
+        pickle). Read it back with :meth:`load_replay_buffer` (or as ``sources``).
+
+        :param path: file path (its folder is created) or a writable binary stream
+        """
+        self.dataset().write(path)  # type: ignore[arg-type]
+        if self.verbose >= 2:
+            print(f"Saved {self.dataset_size()} trajectories to {path}")
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        SB3's ``load_replay_buffer``: replace the stored trajectories by those :meth:`save_replay_buffer` wrote (as
+        :meth:`load_dataset`; a refused file leaves the model's data unchanged).
+
+        :param path: file path or a readable binary stream
+        :param truncate_last_traj: unused (SB3 uses it for ``HerReplayBuffer``): only whole episodes are stored
+        """
+        self.load_dataset(TrajectoryDataset.load(path))  # type: ignore[arg-type]
 
     # -- policy parameters --------------------------------------------------------------------------------------
 

@@ -25,6 +25,7 @@ Importing this module imports ``rl_zoo3``, which patches gymnasium's ``TimeLimit
 import argparse
 import copy
 import os
+import re
 import sys
 import types
 from collections import OrderedDict
@@ -42,7 +43,7 @@ import rl_zoo3.utils
 # isort: on
 from rl_zoo3.exp_manager import ExperimentManager
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import ProgressBarCallback
+from stable_baselines3.common.callbacks import CheckpointCallback, ProgressBarCallback
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer.dataset import TrajectoryDataset
@@ -206,12 +207,18 @@ class MisTransferExperimentManager(ExperimentManager):
     def _saved_trajectories(self) -> TrajectoryDataset | None:
         if not self.continue_training:
             return None
-        path = Path(self.trained_agent).parent / DATASET_FILE
-        return TrajectoryDataset.load(path) if path.is_file() else None
+        path = saved_trajectories_path(Path(self.trained_agent))
+        return None if path is None else TrajectoryDataset.load(path)
 
     def create_callbacks(self) -> None:
         super().create_callbacks()
         self.callbacks = [_ProgressBar() if type(callback) is ProgressBarCallback else callback for callback in self.callbacks]
+        if self._mistransfer:
+            # --save-freq checkpoints keep the trajectories too (save_replay_buffer), so that -i CHECKPOINT resumes
+            # with its data rather than from the config's sources.
+            for callback in self.callbacks:
+                if isinstance(callback, CheckpointCallback):
+                    callback.save_replay_buffer = True
 
     # -- hyperparameter search ----------------------------------------------------------------------------------
 
@@ -245,6 +252,27 @@ class MisTransferExperimentManager(ExperimentManager):
             path = os.path.join(self.save_path, DATASET_FILE)
             model.save_dataset(path)
             print(f"Saved {model.dataset_size()} trajectories (sources and target batches) to {path}")
+
+
+_CHECKPOINT = re.compile(r"(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip")
+
+
+def saved_trajectories_path(trained_agent: Path) -> Path | None:
+    """
+    The trajectories saved with a model: ``trajectories.npz`` next to a final model, or the replay buffer that
+    ``CheckpointCallback(save_replay_buffer=True)`` wrote with a checkpoint (``<prefix>_<N>_steps.zip`` ->
+    ``<prefix>_replay_buffer_<N>_steps.pkl``, the dataset archive under SB3's name).
+
+    :param trained_agent: the model's zip (rl_zoo3's ``-i``)
+    :return: the dataset file, or ``None`` when there is none
+    """
+    beside = trained_agent.parent / DATASET_FILE
+    checkpoint = _CHECKPOINT.fullmatch(trained_agent.name)
+    if checkpoint is not None:
+        buffer = trained_agent.parent / f"{checkpoint['prefix']}_replay_buffer_{checkpoint['steps']}_steps.pkl"
+        if buffer.is_file():
+            return buffer
+    return beside if beside.is_file() else None
 
 
 def register() -> None:
@@ -343,5 +371,6 @@ __all__ = [
     "default_config",
     "enjoy",
     "register",
+    "saved_trajectories_path",
     "train",
 ]

@@ -194,7 +194,8 @@ def test_load_with_an_env_of_other_spaces(tmp_path: Path) -> None:
 
 
 def test_sources_of_another_space(cartpole_sources: TrajectoryDataset) -> None:
-    with pytest.raises(ValueError, match=r"dataset spaces \(obs_dim 4, action_dim 1\) differ from the target's \(obs_dim 1"):
+    # The spaces themselves are compared (before any model is fitted), both named in the message.
+    with pytest.raises(ValueError, match=r"observation space Box.*\(4,\), float64\), the target's is Box.*\(1,\)"):
         MISGPOMDP(LQG, sources=cartpole_sources)
 
 

@@ -19,6 +19,9 @@ if TYPE_CHECKING:
 
 _LAZY = ("MisTransferVecEnv", "make_vec_env")
 
+#: marks this package as sb3_mistransfer's (``envs`` is a common top-level name; sb3_mistransfer checks it on import)
+MISTRANSFER_ENVS = True
+
 #: id -> (string entry point, max_episode_steps); string entry points keep SubprocVecEnv workers importable
 ENV_IDS: dict[str, tuple[str, int]] = {
     "mistransfer/LQG1D-v0": ("envs.lqg:LQG1DEnv", 20),

@@ -18,7 +18,7 @@ from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.transitions import TransitionModel
 from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
-from sb3_mistransfer.mis_gpomdp.config import check_sources, check_vec_normalize
+from sb3_mistransfer.mis_gpomdp.config import check_observation_wrappers, check_sources, check_vec_normalize
 from sb3_mistransfer.mis_gpomdp.target import TargetTask, describe_target
 from sb3_mistransfer.mis_gpomdp.task_models import ModelChoice, build_task_models
 from sb3_mistransfer.models import ModelEstimator
@@ -162,6 +162,7 @@ def build_learner_data(model: "MISGPOMDP", datasets: list[TrajectoryDataset]) ->
     """
     assert model.env is not None
     check_vec_normalize(model.env)
+    check_observation_wrappers(model.env, model.is_transfer)
     target = describe_target(model.env, model.horizon)
     gamma = float(target.gamma) if model._gamma_from_env and target.gamma is not None else float(model.gamma)
     pseudo = run_pseudo_likelihood(model, target)

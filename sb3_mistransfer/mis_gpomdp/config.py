@@ -4,11 +4,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_normalize
 
 from sb3_mistransfer.common.eviction import validate_cap
 from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
 from sb3_mistransfer.common.spaces import check_source_spaces
+from sb3_mistransfer.common.tasks import first_env_attr
 from sb3_mistransfer.common.validation import positive_int
 from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS, ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp.offline import offline_settings
@@ -264,6 +265,28 @@ def check_sources(model: "MISGPOMDP", dataset: "TrajectoryDataset") -> None:
                 f"cv_fit='crossfit' of estimator={model.estimator!r} needs at least 2 per component: collect more "
                 "episodes per (task, policy) pair or use cv_fit='insample'"
             )
+
+
+def check_observation_wrappers(env: VecEnv, transfer: bool) -> None:
+    """
+    Refuse, for the transfer estimators, a VecEnv wrapper that changes the observations (``VecFrameStack``,
+    ``VecTransposeImage``): importance weights evaluate the transition densities of the env's own observations.
+
+    :param env: the target VecEnv
+    :param transfer: whether the estimator weights stored trajectories
+    """
+    own = first_env_attr(env, "observation_space")
+    if transfer and own is not None and own != env.observation_space:
+        wrappers = []
+        wrapper: Any = env
+        while isinstance(wrapper, VecEnvWrapper):
+            wrappers.append(type(wrapper).__name__)
+            wrapper = wrapper.venv
+        raise ValueError(
+            f"the VecEnv's observations {env.observation_space} are not its sub-envs' {own} (wrappers: "
+            f"{', '.join(wrappers) or type(env).__name__}): transfer estimators weight trajectories by the transition "
+            "densities of the env's own observations; use GPOMDP/REINFORCE with this wrapper, or the env without it"
+        )
 
 
 def check_vec_normalize(env: VecEnv) -> None:

@@ -6,13 +6,22 @@ optional attributes are read through ``has_attr`` first: a missing one in ``get_
 seed the learner sees the same random streams in every kind, so the runs agree: to the last bit between the
 subprocess kinds, to float32 rounding against ``DummyVecEnv`` (which keeps rewards in a float32 buffer where a
 subprocess VecEnv stacks the env's float64 rewards). ``VecNormalize`` is refused (its running statistics change
-stored data).
+stored data), and so is, for the transfer estimators, a wrapper that changes the observations (``VecFrameStack``):
+their weights use the transition densities of the env's own observations.
 """
 
 import numpy as np
 import pytest
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    SubprocVecEnv,
+    VecCheckNan,
+    VecEnv,
+    VecFrameStack,
+    VecMonitor,
+    VecNormalize,
+)
 
 import envs  # noqa: F401  (registers mistransfer/*)
 from sb3_mistransfer import MISGPOMDP, collect_dataset
@@ -85,3 +94,21 @@ def test_vec_normalize_over_a_subprocess_vec_env_is_refused_by_name() -> None:
             MISGPOMDP(venv, estimator="GPOMDP")
     finally:
         venv.close()
+
+
+@pytest.mark.filterwarnings("ignore:The environment is already wrapped with a `Monitor`")  # SB3's, meant here
+@pytest.mark.parametrize("estimator", ["GPOMDP", "PDCV"])
+def test_wrappers_that_keep_the_observations_learn_as_the_bare_vec_env(estimator: str) -> None:
+    settings = {"estimator": estimator, "n_min": 4, "ess_min": 8, "batch_episodes": 4, "seed": 0}
+    bare = MISGPOMDP(make_vec_env(LQG, n_envs=2), **settings).learn(400).get_policy_params()
+    for wrap in (lambda v: VecCheckNan(v, raise_exception=True), VecMonitor):
+        wrapped = MISGPOMDP(wrap(make_vec_env(LQG, n_envs=2)), **settings).learn(400).get_policy_params()
+        np.testing.assert_array_equal(wrapped, bare)
+
+
+def test_frame_stacking_works_for_gpomdp_and_is_refused_by_name_for_transfer() -> None:
+    stacked = MISGPOMDP(VecFrameStack(make_vec_env(LQG, n_envs=2), n_stack=2), estimator="GPOMDP", batch_episodes=4, seed=0)
+    stacked.learn(400)
+    assert stacked.get_policy_params().shape == (2,)
+    with pytest.raises(ValueError, match=r"observations Box.*\(2,\).* are not its sub-envs' .*\(1,\).*VecFrameStack"):
+        MISGPOMDP(VecFrameStack(make_vec_env(LQG, n_envs=2), n_stack=2), estimator="PDCV")

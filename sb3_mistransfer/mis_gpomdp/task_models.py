@@ -18,7 +18,12 @@ from sb3_mistransfer.models import CancellingModelEstimator, ModelEstimator, mak
 from sb3_mistransfer.models.base import ModelContext, SourceTasksGetter
 from sb3_mistransfer.models.ideal import ideal_unavailable_message
 from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood, PseudoLikelihoodStd, density_of, is_deterministic
-from sb3_mistransfer.models.source_models import fit_source_models, source_model_settings, task_transitions_of
+from sb3_mistransfer.models.source_models import (
+    fit_source_models,
+    source_model_settings,
+    task_episode_lengths,
+    task_transitions_of,
+)
 
 #: ``(random stream name, source tasks getter, pseudo-likelihood) -> context`` of the learner's target
 ContextFactory = Callable[[str, SourceTasksGetter | None, PseudoLikelihood], ModelContext]
@@ -142,7 +147,9 @@ def build_task_models(
         transitions = task_transitions_of(datasets, target.key)
         if transitions:
             settings = source_model_settings(choice.source_model_kwargs)
-            estimated = dict(fit_source_models(transitions, settings, make_context("source_models", None, pseudo)))
+            lengths = task_episode_lengths(datasets, target.key)
+            context = make_context("source_models", None, pseudo)
+            estimated = dict(fit_source_models(transitions, settings, context, lengths))
     resolved: dict[str, TransitionModel] = {}
 
     def resolve(component: Component) -> TransitionModel:

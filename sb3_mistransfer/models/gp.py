@@ -9,10 +9,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sb3_mistransfer.common.tasks import describe_task
 from sb3_mistransfer.common.transitions import ActionInputs
+from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.models.base import ModelContext, ModelEstimator
 from sb3_mistransfer.models.gaussian_process import GaussianProcess, KernelParameters
 from sb3_mistransfer.models.likelihoods import LIKELIHOODS, Likelihood, make_likelihood
+from sb3_mistransfer.models.pooling import DISAGREEMENT_WARNING, best_shared_model, disagreement_per_trajectory
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
@@ -51,6 +54,9 @@ class GPSettings:
         declared ``transition_noise``, else Gaussian
     :param predict_change: Gaussian family: regress ``s' - s`` (prior "the state persists") rather than ``s'``
     :param stochastic_coordinates: observation indices carrying the noise; ``None``: the env's declaration, else all
+    :param pool_indistinguishable: tasks whose estimated dynamics the data cannot tell apart share one model (source
+        tasks: fitted on their pooled data; the target: a source model that explains its held-out transitions as
+        well as its own model does), see :mod:`sb3_mistransfer.models.pooling`
     """
 
     rho: float = 1.0
@@ -61,6 +67,7 @@ class GPSettings:
     likelihood: str | Likelihood | None = None
     predict_change: bool = True
     stochastic_coordinates: list[int] | None = field(default=None)
+    pool_indistinguishable: bool = True
 
     def __post_init__(self) -> None:
         _positive_numbers("rho", self.rho)
@@ -85,6 +92,8 @@ class GPSettings:
             or not all(isinstance(i, int | np.integer) and not isinstance(i, bool) for i in coordinates)
         ):
             raise ValueError(f"stochastic_coordinates must be a list of observation indices, got {coordinates!r}")
+        if not isinstance(self.pool_indistinguishable, bool):
+            raise ValueError(f"pool_indistinguishable must be True or False, got {self.pool_indistinguishable!r}")
 
     def make_likelihood(self, context: ModelContext) -> Likelihood:
         """
@@ -118,6 +127,7 @@ class GPSettings:
             "likelihood": likelihood,
             "predict_change": self.predict_change,
             "stochastic_coordinates": self.stochastic_coordinates,
+            "pool_indistinguishable": self.pool_indistinguishable,
         }
 
 
@@ -138,6 +148,8 @@ class GPTransitionModel:
         self.gp = gp
         self.likelihood = likelihood
         self.action_inputs = action_inputs
+        #: the transitions the GP was fitted on (held-out comparisons between models), ``None`` before any fit
+        self.training: Transitions | None = None
 
     def inputs(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(N, obs_dim + action inputs)`` regression inputs."""
@@ -212,6 +224,12 @@ def fit_gp_model(
     """
     likelihood = likelihood.copy()
     model = GPTransitionModel(None, likelihood, context.action_inputs)
+    obs, actions, next_obs = (np.asarray(a, dtype=np.float64) for a in (obs, actions, next_obs))
+    clipped = likelihood.censored(next_obs)
+    if clipped.any() and not clipped.all():
+        # A clipped outcome is a censored target (and may reset other coordinates): the GP learns the smooth dynamics
+        # from the others; the likelihood gives clipped outcomes their tail mass.
+        obs, actions, next_obs = obs[~clipped], actions[~clipped], next_obs[~clipped]
     x = model.inputs(obs, actions)
     y = likelihood.targets(obs, actions, next_obs)
     outputs = np.concatenate([y, likelihood.auxiliary_targets(obs, next_obs)], axis=1)
@@ -222,8 +240,16 @@ def fit_gp_model(
     gp.fit(x, outputs, kernel)
     k = likelihood.n_modelled
     likelihood.fit_noise(y, gp.loo_mean[:, :k], gp.noise_variances[:k])
-    likelihood.use_pseudo_likelihood(np.asarray(obs, dtype=np.float64), np.asarray(next_obs, dtype=np.float64), what)
+    likelihood.use_pseudo_likelihood(obs, next_obs, what)
+    floor = likelihood.regression_noise_floor()
+    if floor is not None and np.any(gp.noise_variances[:k] < floor):
+        # Deterministic data: a GP that interpolates them exactly extrapolates wildly just outside them, and two
+        # models of the same dynamics then disagree by hundreds of nats per trajectory (refit with a noise floor).
+        fixed = [float(v) for v in np.maximum(gp.noise_variances[:k], floor)] + [None] * (outputs.shape[1] - k)
+        gp = GaussianProcess(settings.rho, np.asarray(settings.lengthscales, dtype=np.float64), fixed, False)
+        gp.fit(x, outputs, kernel)
     model.gp = gp
+    model.training = (obs, actions, next_obs)
     return model
 
 
@@ -261,6 +287,26 @@ def source_transitions(buffer: "TrajectoryBuffer") -> tuple[np.ndarray, np.ndarr
     return buffer.episodes.select(buffer.task_of_rows() != 0).valid()
 
 
+def mean_episode_length(buffer: "TrajectoryBuffer", task_index: int) -> float:
+    """:return: the mean number of transitions per stored trajectory of a task (0 without any)."""
+    lengths = buffer.lengths[buffer.task_of_rows() == task_index]
+    return float(lengths.mean()) if lengths.size else 0.0
+
+
+def disagreement_message(task: str, nats: float, env_id: str) -> str:
+    """The warning of a large disagreement between the target model and a source task's model."""
+    return (
+        f"{env_id}: the estimated target model and the model of source task {task} disagree by {nats:.3g} nats per "
+        "trajectory on that task's own transitions (mean |log q_target - log q_source| per step times its episode "
+        "length; logged as train/model_disagreement): the importance weights of its trajectories are decided by the "
+        "models, not by the policies, and the ESS collapses. If the tasks share their dynamics, this is model error: "
+        "give the target model more data (model_estimator_kwargs max_gp_samples), fit the kernel "
+        "(fit_hyperparameters=True or 'sources'), declare the noiseless coordinates (stochastic_coordinates) or widen "
+        "pseudo_likelihood_std. If they do not, the source is far from the target: leave it out, or expect sample "
+        "reuse from it to add little."
+    )
+
+
 def random_subset(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
     """:return: sorted indices of ``min(n, size)`` distinct items drawn uniformly."""
     return np.arange(n) if n <= size else np.sort(rng.choice(n, size=size, replace=False))
@@ -285,6 +331,7 @@ class GPModelEstimator(ModelEstimator):
         likelihood: str | Likelihood | None = None,
         predict_change: bool = True,
         stochastic_coordinates: list[int] | None = None,
+        pool_indistinguishable: bool = True,
     ) -> None:
         self.settings = GPSettings(
             rho,
@@ -295,7 +342,13 @@ class GPModelEstimator(ModelEstimator):
             likelihood,
             predict_change,
             stochastic_coordinates,
+            pool_indistinguishable,
         )
+        #: source task keys whose (estimated) model is the target model, empty when it is the target's own GP
+        self.shared_with: list[str] = []
+        #: per source task key, :func:`~sb3_mistransfer.models.pooling.disagreement_per_trajectory` of the target model
+        self.disagreement: dict[str, float] = {}
+        self._warned_disagreement = False
         self._seen = 0
         self._kernel: list[KernelParameters] | None = None
         self._kernel_fitted_at = 0
@@ -348,8 +401,55 @@ class GPModelEstimator(ModelEstimator):
 
     def update(self, buffer: "TrajectoryBuffer") -> bool:
         changed = self._fit_target_gp(buffer)
-        self.model = self.plugin
+        if changed:
+            self.model = self._shared_or_own(buffer)
+            self._check_disagreement(buffer)
+        elif self.plugin.gp is None:
+            self.model = self.plugin
         return changed
+
+    def _estimated_sources(self) -> dict[str, tuple[str, "GPTransitionModel"]]:
+        """``{task key: (description, model)}`` of the source tasks with estimated GP models."""
+        if self.context.source_tasks is None:
+            return {}
+        return {
+            key: (describe_task(env_id, task), model)
+            for key, (env_id, task, model) in self.context.source_tasks().items()
+            if isinstance(model, GPTransitionModel)
+        }
+
+    def _shared_or_own(self, buffer: "TrajectoryBuffer") -> "GPTransitionModel":
+        """The target model: a source model that explains the target's held-out transitions (pooling), else its GP."""
+        self.shared_with = []
+        sources = self._estimated_sources()
+        if not self.settings.pool_indistinguishable or not sources or self.plugin.training is None:
+            return self.plugin
+        distinct: dict[int, GPTransitionModel] = {id(m): m for _, m in sources.values()}
+        candidates = list(distinct.values())
+        chosen, _ = best_shared_model(self.plugin, candidates, mean_episode_length(buffer, 0))
+        if chosen is None:
+            return self.plugin
+        shared = candidates[chosen]
+        self.shared_with = [key for key, (_, m) in sources.items() if m is shared]
+        return shared
+
+    def _check_disagreement(self, buffer: "TrajectoryBuffer") -> None:
+        """Measure the disagreement of the target model with every source model, and warn once when it is large."""
+        sources = self._estimated_sources()
+        self.disagreement = {}
+        for index, task in enumerate(buffer.tasks[1:], start=1):
+            if task.key not in sources:
+                continue
+            model = sources[task.key][1]
+            transitions = task_transitions(buffer, index)
+            length = mean_episode_length(buffer, index)
+            self.disagreement[task.key] = disagreement_per_trajectory(self.model, model, transitions, length)
+        if not self.disagreement or self._warned_disagreement:
+            return
+        worst = max(self.disagreement, key=lambda key: self.disagreement[key])
+        if self.disagreement[worst] > DISAGREEMENT_WARNING:
+            self._warned_disagreement = True
+            warn_user(disagreement_message(sources[worst][0], self.disagreement[worst], self.context.env_id))
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         return self.model.log_prob(obs, actions, next_obs)
@@ -360,11 +460,15 @@ class GPModelEstimator(ModelEstimator):
 
     def diagnostics(self) -> dict[str, float]:
         model = self.gp_model
-        return {
+        values = {
             "gp_samples": float(model.n_samples),
             "noise_std": float(np.mean(model.noise_std)),
             "fit_seconds": float(self.fit_seconds),
+            "shared_sources": float(len(self.shared_with)),
         }
+        if self.disagreement:
+            values["disagreement"] = float(max(self.disagreement.values()))
+        return values
 
     def config(self) -> dict[str, Any]:
         return self.settings.config()

@@ -33,7 +33,7 @@ from gymnasium import spaces
 from scipy.special import log_ndtr
 
 from sb3_mistransfer.common.transitions import TransitionModel, action_bounds
-from sb3_mistransfer.models.pseudo_likelihood import PseudoLikelihood
+from sb3_mistransfer.models.pseudo_likelihood import REGRESSION_NOISE_FLOOR, PseudoLikelihood
 
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 # An observation within this relative distance of a finite bound is the clipped outcome (as in the exact models).
@@ -151,6 +151,18 @@ class Likelihood(ABC):
         :param what: the model, for the warning
         """
 
+    def censored(self, next_obs: np.ndarray) -> np.ndarray:
+        """
+        :param next_obs: ``(N, obs_dim)`` next states
+        :return: ``(N,)`` which transitions ended clipped at a bound (their regression targets are censored; families
+            without bounds: none)
+        """
+        return np.zeros(np.shape(next_obs)[0], dtype=bool)
+
+    def regression_noise_floor(self) -> np.ndarray | None:
+        """:return: ``(k,)`` the least regression noise variance of the GP (``None``: none; see the Gaussian family)."""
+        return None
+
     @abstractmethod
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, mean: np.ndarray) -> np.ndarray:
         """``(N,)`` log-density of ``next_obs`` given the predicted mean ``(N, k)`` of ``y``."""
@@ -209,6 +221,27 @@ class GaussianLikelihood(Likelihood):
             pseudo.activate(obs, next_obs, what, self.coordinates[flagged].tolist(), self.noise_std[flagged])
         assert pseudo.scale is not None
         self.noise_std = np.maximum(self.noise_std, pseudo.scale[self.coordinates])
+
+    def censored(self, next_obs: np.ndarray) -> np.ndarray:
+        # Any coordinate on a finite bound: the clip may have changed the others too (MountainCar's wall resets the
+        # velocity), so such a transition does not show the smooth dynamics a GP regresses.
+        next_obs = np.asarray(next_obs, dtype=np.float64)
+        finite_high, finite_low = np.isfinite(self.high), np.isfinite(self.low)
+        high, low = np.where(finite_high, self.high, 0.0), np.where(finite_low, self.low, 0.0)
+        at_high = finite_high & (next_obs >= high - _BOUND_RTOL * np.maximum(1.0, np.abs(high)))
+        at_low = finite_low & (next_obs <= low + _BOUND_RTOL * np.maximum(1.0, np.abs(low)))
+        return np.any(at_high | at_low, axis=1)
+
+    def regression_noise_floor(self) -> np.ndarray | None:
+        """
+        :return: under the run's pseudo-likelihood, ``(REGRESSION_NOISE_FLOOR sigma_k)^2`` per modelled coordinate:
+            errors far below the pseudo-likelihood's width do not change the weights, and fitting deterministic data
+            more exactly only makes the interpolant wilder between and beyond them
+        """
+        pseudo = self.pseudo_likelihood
+        if pseudo is None or pseudo.scale is None or self.noise_is_fixed:
+            return None
+        return (REGRESSION_NOISE_FLOOR * pseudo.scale[self.coordinates]) ** 2
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, mean: np.ndarray) -> np.ndarray:
         mu = self._offset(obs) + mean

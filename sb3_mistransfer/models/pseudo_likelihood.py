@@ -39,6 +39,8 @@ from sb3_mistransfer.common.user_warnings import warn_user
 
 #: a fitted noise std below this fraction of the spread of a coordinate's change counts as (near-)deterministic
 NEAR_DETERMINISTIC_RATIO = 0.01
+#: under the pseudo-likelihood, a GP's regression noise std is at least this fraction of the scale (a smooth fit)
+REGRESSION_NOISE_FLOOR = 0.01
 #: a coordinate that never changes gets this scale relative to its magnitude (any positive scale then cancels)
 _CONSTANT_RELATIVE_SCALE = 1e-6
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
@@ -261,6 +263,7 @@ def density_of(model: Any, pseudo_likelihood: PseudoLikelihood | None, what: str
 
 __all__ = [
     "NEAR_DETERMINISTIC_RATIO",
+    "REGRESSION_NOISE_FLOOR",
     "DeterministicDynamicsWarning",
     "DeterministicModelDensity",
     "PseudoLikelihood",

@@ -201,6 +201,9 @@ SHOWS_A_MECHANISM: dict[tuple[str, str], str] = {
     ("docs/model_estimators.md", "model.learn(total_timesteps=20_000)  # 100 target episodes of 200 steps"): (
         "estimated target and source models on a gymnasium env (a linear policy does not learn the pendulum)"
     ),
+    ("docs/model_estimators.md", "    model.learn(3 * 999, reset_num_timesteps=False)"): (
+        "estimated models of identical dynamics share one model (asserted in the block)"
+    ),
 }
 
 

@@ -96,10 +96,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         results: list[Run] = list(pool.map(one_run, *zip(*jobs, strict=True)))
     print(f"{setting.env_id}, {args.episodes} target episodes, {args.seeds} seeds, curve every {args.eval_every} "
           f"episodes on {args.eval_episodes} fresh episodes; area = mean of the curve (mean ± s.e. over seeds)")  # fmt: skip
-    print("| learner | Adam step | area | final | ESS / stored trajectories (first, middle, last evaluation; mean over seeds) | CPU s |")
+    print("| learner | Adam step | area | final | ESS / stored trajectories (first, middle, last evaluation) | CPU s |")
     print("|---|---|---|---|---|---|")
     for label in labels:
-        rows: list[tuple[float, str]] = []
+        rows: list[tuple[float, float, str]] = []
         for lr in args.learning_rates:
             runs = [r for r in results if r[0] == label and r[1] == lr]
             curves = [np.asarray(r[3]) for r in runs]
@@ -110,14 +110,14 @@ def main(argv: Sequence[str] | None = None) -> None:
                 length = min(len(r[4]) for r in runs)
                 mean_ess = np.mean([r[4][:length] for r in runs], axis=0)
                 ess = ", ".join(f"{mean_ess[i]:.2f}" for i in (0, length // 2, length - 1))
-            row = (
-                f"| {label} | {lr:g} | {areas.mean():.1f} ± {se(areas):.1f} | {finals.mean():.1f} ± {se(finals):.1f} | "
-                f"{ess} | {np.mean([r[5] for r in runs]):.0f} |"
+            cells = (
+                f"{areas.mean():.1f} ± {se(areas):.1f} | {finals.mean():.1f} ± {se(finals):.1f} | {ess} | "
+                f"{np.mean([r[5] for r in runs]):.0f} |"
             )
-            rows.append((float(areas.mean()), row))
+            rows.append((float(areas.mean()), lr, cells))
         best = max(rows)[1]
-        for _, row in rows:  # the learner's best step (by area) in bold
-            print(row.replace(f"| {label} | ", f"| {label} | **").replace(" | ", "** | ", 2) if row == best else row)
+        for _, lr, cells in rows:  # the learner's best step (by area) in bold
+            print(f"| {label} | " + (f"**{lr:g}**" if lr == best else f"{lr:g}") + f" | {cells}")
 
 
 if __name__ == "__main__":

@@ -268,6 +268,8 @@ def test_the_skipped_set_stays_small() -> None:
             "docs/results.md: .venv/bin/python -m sb3_mistransfer.experiments list",
             'docs/zoo.md: .venv/bin/pip install -c constraints.txt -e ".[zoo]"',
             "docs/model_estimators.md: .venv/bin/python -m sb3_mistransfer.examples.deterministic_dynamics --env cartpole",
+            "docs/model_estimators.md: python -m sb3_mistransfer.examples.transfer_curves --env mountain-car --seeds 4 "
+            "--episodes 60",
         ]
     ), "skipped blocks changed:\n" + "\n".join(described)
 

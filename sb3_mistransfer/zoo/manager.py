@@ -25,7 +25,6 @@ Importing this module imports ``rl_zoo3``, which patches gymnasium's ``TimeLimit
 import argparse
 import copy
 import os
-import re
 import sys
 import types
 from collections import OrderedDict
@@ -50,13 +49,13 @@ from sb3_mistransfer.dataset import TrajectoryDataset
 from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS, TRANSFER_ESTIMATORS
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.mis_gpomdp import normalize_estimator
+from sb3_mistransfer.zoo.saved_data import DATASET_FILE, saved_trajectories_path
 from sb3_mistransfer.zoo.search_space import DEFAULT_ESTIMATORS, Sampler, describe_dimension, make_sampler, search_ranges
 from sb3_mistransfer.zoo.sources import SourcesSpecError, load_sources, parse_kwargs_string, parse_sources
 
 #: rl_zoo3 algorithm names registered by :func:`register`
 ALGO_NAMES = ("mis_gpomdp", "gpomdp")
 #: file name of the trajectories saved next to a trained model
-DATASET_FILE = "trajectories.npz"
 #: prefix of command-line overrides of nested ``sources`` keys (``-params sources.n_tasks:2``)
 SOURCES_OVERRIDE_PREFIX = "sources."
 #: keyword-argument hyperparameters of the model estimators (mappings, or ``"dict(...)"`` strings)
@@ -252,27 +251,6 @@ class MisTransferExperimentManager(ExperimentManager):
             path = os.path.join(self.save_path, DATASET_FILE)
             model.save_dataset(path)
             print(f"Saved {model.dataset_size()} trajectories (sources and target batches) to {path}")
-
-
-_CHECKPOINT = re.compile(r"(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip")
-
-
-def saved_trajectories_path(trained_agent: Path) -> Path | None:
-    """
-    The trajectories saved with a model: ``trajectories.npz`` next to a final model, or the replay buffer that
-    ``CheckpointCallback(save_replay_buffer=True)`` wrote with a checkpoint (``<prefix>_<N>_steps.zip`` ->
-    ``<prefix>_replay_buffer_<N>_steps.pkl``, the dataset archive under SB3's name).
-
-    :param trained_agent: the model's zip (rl_zoo3's ``-i``)
-    :return: the dataset file, or ``None`` when there is none
-    """
-    beside = trained_agent.parent / DATASET_FILE
-    checkpoint = _CHECKPOINT.fullmatch(trained_agent.name)
-    if checkpoint is not None:
-        buffer = trained_agent.parent / f"{checkpoint['prefix']}_replay_buffer_{checkpoint['steps']}_steps.pkl"
-        if buffer.is_file():
-            return buffer
-    return beside if beside.is_file() else None
 
 
 def register() -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from sb3_mistransfer import TrajectoryDataset
-from sb3_mistransfer.zoo.manager import DATASET_FILE, saved_trajectories_path
+from sb3_mistransfer.zoo.saved_data import DATASET_FILE, saved_trajectories_path  # no rl_zoo3 in this process
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -142,7 +142,7 @@ def target_kwargs(scenario: Scenario, variant: Variant) -> dict[str, Any]:
 
 
 #: the fields of a variant's configuration that determine its results (the others are labels)
-RESULT_FIELDS = ("kind", "env_id", "env_kwargs", "sources", "params", "evaluation_episodes")
+RESULT_FIELDS = ("kind", "env_id", "env_kwargs", "sources", "params", "evaluation_episodes", "evaluation_every")
 
 
 def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
@@ -157,6 +157,7 @@ def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
         "env_kwargs": target_kwargs(scenario, variant),
         "sources": None if variant.sources is None else scenario.sources[variant.sources].config(),
         "evaluation_episodes": scenario.evaluation_episodes,
+        "evaluation_every": scenario.evaluation_every,
     }
     if variant.kind == "exact-gradient":
         config["params"] = {**exact_settings(scenario), **variant.params}

@@ -114,6 +114,12 @@ class Scenario:
         budget, one worker); ``list`` extrapolates the scenario's time from it
     :param evaluation_episodes: if > 0, the final policy of every learner is evaluated on this many fresh episodes
         (column ``eval_return`` of the last row)
+    :param evaluation_every: if > 0 (with ``evaluation_episodes``), the current policy is also evaluated on fresh
+        episodes at every multiple of this many target episodes up to the budget (not counted in it): the learning
+        curve of the transfer metrics
+    :param curve: CSV column the transfer metrics are computed from (``""``: the headline)
+    :param thresholds: bands of the time-to-threshold metric: ``curve`` below (lower is better) or above each
+    :param jumpstart_episodes: target episodes after which the jumpstart metric is read
     """
 
     name: str
@@ -134,6 +140,10 @@ class Scenario:
     kind: str = "curves"
     seconds_per_seed: float | None = None
     evaluation_episodes: int = 0
+    evaluation_every: int = 0
+    curve: str = ""
+    thresholds: tuple[float, ...] = ()
+    jumpstart_episodes: int = 10
 
     def __post_init__(self) -> None:
         keys = [v.key for v in self.variants]
@@ -177,6 +187,8 @@ LQR_THETA_0 = -0.1
 LQR_GAINS: tuple[tuple[float, ...], ...] = tuple((round(-0.1 * k, 10),) for k in range(1, 9))
 LQR_POLICY = {"theta_init": [LQR_THETA_0]}
 LQR_N_MIN = 5
+#: the LQR's time-to-threshold bands: |theta - K*| below each (K* = -0.615, theta_0 = -0.1 starts 0.515 away)
+LQR_THRESHOLDS = (0.15, 0.10)
 LQR_TRANSFER = {
     "policy_kwargs": LQR_POLICY,
     "learning_rate": 1e-5,
@@ -263,6 +275,7 @@ LQR_TRANSFER_SCENARIO = Scenario(
     panels=(Panel("distance", "|theta - K*|"),),
     headline="distance",
     higher_is_better=False,
+    thresholds=LQR_THRESHOLDS,
     seconds_per_seed=17.6,
 )
 
@@ -288,6 +301,7 @@ LQR_SAMPLE_REUSE_SCENARIO = Scenario(
     panels=(Panel("distance", "|theta - K*|"),),
     headline="distance",
     higher_is_better=False,
+    thresholds=LQR_THRESHOLDS,
     seconds_per_seed=5.5,
 )
 
@@ -346,6 +360,7 @@ LQR_SOURCE_DISTANCE_SCENARIO = Scenario(
     ),
     headline="distance",
     higher_is_better=False,
+    thresholds=LQR_THRESHOLDS,
     seconds_per_seed=14.9,
 )
 
@@ -415,6 +430,7 @@ LQR_STEP_SIZES_SCENARIO = Scenario(
     headline="distance",
     higher_is_better=False,
     kind="step-sizes",
+    thresholds=LQR_THRESHOLDS,
     seconds_per_seed=150.0,
 )
 
@@ -486,7 +502,47 @@ LQR_OFFLINE_STEPS_SCENARIO = Scenario(
     headline="distance",
     higher_is_better=False,
     kind="step-sizes",
+    thresholds=LQR_THRESHOLDS,
     seconds_per_seed=502.0,  # measured: 8 seeds x 120 variants, 4 017 s of CPU time
+)
+
+#: learners of the learning-curve comparison, each with its own step grid (optimizer -> step sizes)
+LQR_CURVE_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
+    "gpomdp": {"sgd": (3e-5, 1e-4, 3e-4), "adam": (3e-2, 1e-1, 3e-1)},
+    "one-step": {"sgd": (3e-5, 1e-4, 3e-4), "adam": (3e-2, 1e-1, 3e-1)},
+    "auto": {"sgd": (1e-4, 3e-4, 1e-3), "adam": (3e-3, 3e-2, 1e-1)},
+}
+LQR_CURVE_LEARNERS: tuple[tuple[str, LearnerRow], ...] = (
+    *(("gpomdp", ((f"gpomdp-{b}", f"GPOMDP (batch {b})", "GPOMDP", None, {"batch_episodes": b}))) for b in (10, 5, 2)),
+    ("one-step", ("pdcv", "PDCV, 1 step", "PDCV", "paper", {})),
+    ("one-step", ("pdcv-sr", "PDCV sample reuse, 1 step", "PDCV", None, {})),
+    ("auto", ("pdcv-auto", "PDCV, auto", "PDCV", "paper", {"offline_steps": "auto"})),
+    ("auto", ("pdcv-sr-auto", "PDCV sample reuse, auto", "PDCV", None, {"offline_steps": "auto"})),
+)
+
+LQR_CURVES_SCENARIO = Scenario(
+    name="lqr-curves",
+    title="LQR: transfer judged on the learning curve (area, time to threshold, jumpstart, final)",
+    figure="not in the paper (transfer metrics, Taylor & Stone 2009)",
+    description=(
+        "The LQR transfer setting of Fig. 1 (left) with the paper's sources; GPOMDP with batches of 10, 5 and 2, "
+        "PDCV with one step per batch and with 'auto' offline steps, each with the sources and without them (sample "
+        "reuse), over SGD and Adam step grids; every learner's step size is chosen once, by the area under its "
+        "learning curve of |theta - K*| over the budget, and every metric is read at that step."
+    ),
+    env_id=LQG_ENV,
+    learner_defaults=LQR_TRANSFER,
+    sources={"paper": LQR_PAPER_SOURCES},
+    variants=tuple(
+        variant for grid, row in LQR_CURVE_LEARNERS for variant in _sweep((row,), LQR_CURVE_GRIDS[grid], "pdcv@sgd-1e-04")
+    ),
+    budget=500,
+    seeds=40,
+    panels=(Panel("distance", "final |theta - K*|", log=True),),
+    headline="distance",
+    higher_is_better=False,
+    kind="step-sizes",
+    thresholds=LQR_THRESHOLDS,
 )
 
 # -- Cart-pole (Section 6.2, Appendix D.2) ----------------------------------------------------------------------------
@@ -847,6 +903,7 @@ SCENARIOS: dict[str, Scenario] = {
         LQR_SOURCE_DISTANCE_SCENARIO,
         LQR_STEP_SIZES_SCENARIO,
         LQR_OFFLINE_STEPS_SCENARIO,
+        LQR_CURVES_SCENARIO,
         CARTPOLE_SCENARIO,
         CARTPOLE_STEP_SIZES_SCENARIO,
         MINIGOLF_SCENARIO,

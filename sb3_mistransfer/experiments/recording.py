@@ -7,6 +7,7 @@ at theta_k (ESS, importance-weight statistics, the share of the weight mass carr
 the final parameters after the budget is spent. Rows are plain dicts of floats.
 """
 
+import math
 import time
 from collections.abc import Callable
 
@@ -16,6 +17,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_mistransfer.estimators import task_weight_statistics
 
 PolicyMetrics = Callable[[np.ndarray], dict[str, float]]
+#: the current policy's return on fresh episodes, given the grid point it is measured for (seeds its episodes)
+Evaluator = Callable[[float], float]
 
 
 class ParameterTracker(BaseCallback):
@@ -62,16 +65,34 @@ class IterationRecorder(BaseCallback):
     learner's task order), and ``wall_time`` (seconds since training started). Values that do not exist for a row
     (no batch after the final parameters, no step after a failure) are NaN.
 
+    With an ``evaluator``, the learning curve on fresh episodes: ``eval_at`` and ``eval_return`` of row ``k`` are the
+    first evaluation point (a multiple of ``evaluate_every``, or the budget) in ``[episodes before theta_k,
+    episodes after its batch)`` and theta_k's return on fresh episodes measured for it (NaN when no point falls in
+    that range); those episodes are not counted in the budget.
+
     :param budget: target episodes after which no new batch is started
     :param policy_metrics: extra columns computed from theta (e.g. the exact distance to the optimum)
     :param n_source_tasks: number of source tasks (fixes the share columns)
+    :param evaluator: the current policy's return on fresh episodes (None: no learning curve on fresh episodes)
+    :param evaluate_every: evaluation points every this many target episodes (and at the budget)
     """
 
-    def __init__(self, budget: int, policy_metrics: PolicyMetrics | None = None, n_source_tasks: int = 0) -> None:
+    def __init__(
+        self,
+        budget: int,
+        policy_metrics: PolicyMetrics | None = None,
+        n_source_tasks: int = 0,
+        evaluator: Evaluator | None = None,
+        evaluate_every: int = 50,
+    ) -> None:
         super().__init__()
         self.budget = int(budget)
         self.policy_metrics = policy_metrics
         self.n_source_tasks = int(n_source_tasks)
+        self.evaluator = evaluator
+        self.evaluate_every = int(evaluate_every)
+        if evaluator is not None and self.evaluate_every < 1:
+            raise ValueError(f"evaluate_every must be at least 1, got {evaluate_every}")
         self.rows: list[dict[str, float]] = []
         self.collected = 0
         self._open: dict[str, float] | None = None
@@ -90,7 +111,17 @@ class IterationRecorder(BaseCallback):
         row.update({f"theta_{k}": float(v) for k, v in enumerate(theta)})
         row.update({"batch_episodes": np.nan, "batch_return": np.nan})
         row.update(self._step_statistics(None))
+        if self.evaluator is not None:
+            row.update({"eval_at": np.nan, "eval_return": np.nan})
         return row
+
+    def evaluation_point(self, start: float, end: float) -> float | None:
+        """:return: the first evaluation point in ``[start, end)`` within the budget, or None."""
+        every = self.evaluate_every
+        point = math.ceil(start / every) * every
+        if point > self.budget:
+            point = self.budget  # the budget is a point even when it is not a multiple
+        return float(point) if start <= point < end and point <= self.budget else None
 
     def _step_statistics(self, weights: np.ndarray | None) -> dict[str, float]:
         names = ["ess", "n_trajectories", "weights_mean", "weights_max", "weights_min", "weights_var", "share_target"]
@@ -153,7 +184,13 @@ class IterationRecorder(BaseCallback):
         n_episodes = int(returns.shape[0])
         self._open["batch_episodes"] = float(n_episodes)
         self._open["batch_return"] = float(returns.mean())
+        before = self.collected
         self.collected += n_episodes
+        point = None if self.evaluator is None else self.evaluation_point(before, self.collected)
+        if point is not None:
+            # theta_k is still the policy: the gradient step on this batch comes after this hook
+            self._open["eval_at"] = point
+            self._open["eval_return"] = self.evaluator(point)  # type: ignore[misc]
         # The weights object present now belongs to the previous step: the next one is this batch's.
         self._weights_at_batch = self.model.last_weights  # type: ignore[attr-defined]
 
@@ -169,8 +206,12 @@ class IterationRecorder(BaseCallback):
             return
         self._close_row()
         row = self._policy_row()
+        point = None if self.evaluator is None else self.evaluation_point(self.collected, math.inf)
+        if point is not None:  # the final parameters hold from here (a run that stopped before the budget)
+            row["eval_at"] = point
+            row["eval_return"] = self.evaluator(point)  # type: ignore[misc]
         row["wall_time"] = time.perf_counter() - self._start
         self.rows.append(row)
 
 
-__all__ = ["IterationRecorder", "ParameterTracker", "PolicyMetrics"]
+__all__ = ["Evaluator", "IterationRecorder", "ParameterTracker", "PolicyMetrics"]

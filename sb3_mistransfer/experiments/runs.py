@@ -25,7 +25,7 @@ from sb3_mistransfer import __version__
 from sb3_mistransfer.common.distributions import PAPER_LOG_STD
 from sb3_mistransfer.common.transitions import env_actions
 from sb3_mistransfer.dataset import TrajectoryDataset
-from sb3_mistransfer.experiments.recording import IterationRecorder, PolicyMetrics
+from sb3_mistransfer.experiments.recording import Evaluator, IterationRecorder, PolicyMetrics
 from sb3_mistransfer.experiments.results import format_run_csv
 from sb3_mistransfer.experiments.scenarios import Scenario, Variant, get_scenario
 from sb3_mistransfer.experiments.smoke import smoke_scenario
@@ -104,6 +104,14 @@ def run_seeds(seed: int) -> tuple[int, int]:
 def evaluation_seed(seed: int) -> np.random.SeedSequence:
     """:return: the evaluation stream of seed index ``seed`` (a third child, independent of :func:`run_seeds`'s)."""
     return np.random.SeedSequence(int(seed)).spawn(3)[2]
+
+
+def curve_seed(seed: int, point: float) -> np.random.SeedSequence:
+    """
+    :return: the stream of the evaluation at ``point`` target episodes of the learning curve of seed index ``seed``
+        (a fourth child of ``SeedSequence(seed)``, one grandchild per point: independent of the other streams)
+    """
+    return np.random.SeedSequence(int(seed), spawn_key=(3, int(point)))
 
 
 def evaluation_return(env: gym.Env, model: MISGPOMDP, episodes: int, seed: np.random.SeedSequence) -> float:
@@ -295,13 +303,25 @@ def learner_rows(job: RunJob, scenario: Scenario, variant: Variant) -> tuple[lis
     env = gym.make(scenario.env_id, **target_kwargs(scenario, variant))
     recorder: IterationRecorder | None = None
     status, message = "ok", ""
+    # the learning curve on fresh episodes (the batch returns lag behind the policy)
+    curve = bool(scenario.evaluation_episodes and scenario.evaluation_every)
     try:
         model = MISGPOMDP(policy, env, sources=sources, seed=learner_seed, **params)
         buffer = model.trajectory_buffer
         assert buffer is not None
         n_source_tasks = len(buffer.task_keys) - 1 if model.is_transfer else 0
         info["source_tasks"] = [json.loads(key) for key in buffer.task_keys[1:]] if model.is_transfer else []
-        recorder = IterationRecorder(job.budget, lqr_metrics(env, _policy_std(params)), n_source_tasks)
+        evaluator: Evaluator | None = None
+        if curve:
+            evaluation_env = gym.make(scenario.env_id, **target_kwargs(scenario, variant))
+
+            def evaluate(point: float) -> float:
+                return evaluation_return(evaluation_env, model, scenario.evaluation_episodes, curve_seed(job.seed, point))
+
+            evaluator = evaluate
+        recorder = IterationRecorder(
+            job.budget, lqr_metrics(env, _policy_std(params)), n_source_tasks, evaluator, scenario.evaluation_every or 50
+        )
         largest_batch = max(
             int(params.get("batch_episodes", 10)), int(params.get("n_min", 1)), math.ceil(params.get("ess_min", 1))
         )
@@ -313,14 +333,15 @@ def learner_rows(job: RunJob, scenario: Scenario, variant: Variant) -> tuple[lis
         if recorder is not None:
             recorder.finish()
     rows = [] if recorder is None else recorder.rows
-    if scenario.evaluation_episodes and rows:
-        # the final policy on fresh episodes (the batch returns lag behind the policy): the last row's eval_return
+    if scenario.evaluation_episodes and rows and not (curve and math.isfinite(rows[-1]["eval_at"])):
+        # the final policy on fresh episodes: the last row's eval_return
         final = evaluation_return(
             gym.make(scenario.env_id, **target_kwargs(scenario, variant)), model, scenario.evaluation_episodes,
             evaluation_seed(job.seed),
         )  # fmt: skip
-        for row in rows:
-            row["eval_return"] = math.nan
+        if not curve:
+            for row in rows:
+                row["eval_return"] = math.nan
         rows[-1]["eval_return"] = final
     return rows, status, message, info
 
@@ -377,6 +398,8 @@ __all__ = [
     "Outcome",
     "RunJob",
     "SourceJob",
+    "curve_seed",
+    "evaluation_return",
     "exact_gradient_rows",
     "execute",
     "learner_rows",

@@ -547,6 +547,14 @@ LQR_CURVES_SCENARIO = Scenario(
 
 # -- Cart-pole (Section 6.2, Appendix D.2) ----------------------------------------------------------------------------
 
+#: cart-pole and minigolf learning curves: the current policy's mean return on fresh episodes every this many
+#: target episodes (not counted in the budget; the batch returns lag behind the policy)
+CURVE_EVALUATION_EVERY = 50
+#: cart-pole's time-to-threshold bands: return above half and three quarters of the horizon's 200
+CARTPOLE_THRESHOLDS = (100.0, 150.0)
+#: minigolf's bands: above -12 (half-way from the initial policy's -19 to the best linear policy's -5) and above -8
+MINIGOLF_THRESHOLDS = (-12.0, -8.0)
+
 CARTPOLE_ENV = "mistransfer/ContinuousCartPole-v0"
 CARTPOLE_N_MIN = 3
 CARTPOLE_RANGES = {"masscart": (0.8, 1.2), "length": (0.3, 0.7)}
@@ -620,7 +628,8 @@ CARTPOLE_SCENARIO = Scenario(
         "Target m = 1.0, l = 0.5 (Gaussian noise of std 0.05 on both velocities, so the density is exact); 5 source "
         "tasks m ~ U[0.8, 1.2], l ~ U[0.3, 0.7] per seed, behaviour policies = 10 iterates of a GPOMDP learner on "
         "each source task (batch 10, SGD 1e-3), 10 episodes each; PD-MIS with SGD 1e-3, adaptive batches n_min 3, "
-        "ESS_min 20, theta_0 = 0. Metric: mean return of the batch collected with the current policy. The last "
+        "ESS_min 20, theta_0 = 0. Metrics: mean return of the batch collected with the current policy, and of the current "
+        "policy on 100 fresh episodes every 50 target episodes. The last "
         "variant uses the authors' setting instead: deterministic dynamics weighted with a N(0, 0.09 I) "
         "pseudo-likelihood (a different target task: no noise)."
     ),
@@ -662,6 +671,10 @@ CARTPOLE_SCENARIO = Scenario(
     higher_is_better=True,
     seconds_per_seed=171.0,
     evaluation_episodes=100,
+    evaluation_every=CURVE_EVALUATION_EVERY,
+    curve="eval_return",
+    thresholds=CARTPOLE_THRESHOLDS,
+    jumpstart_episodes=CURVE_EVALUATION_EVERY,
 )
 
 # -- Minigolf (Section 6.3, Appendix D.3) -----------------------------------------------------------------------------
@@ -692,8 +705,9 @@ MINIGOLF_SCENARIO = Scenario(
     description=(
         "Target putter 1.0 m, friction 0.131, hole 0.10 m; 5 source tasks drawn per seed from the paper's ranges, "
         "10 fixed behaviour policies of increasing quality, 40 episodes per pair; PDCV with Adam 1e-2, adaptive "
-        "batches n_min 5, ESS_min 20, features [1, s/20, (s/20)^2, (s/20)^3], theta_0 = 0. Metric: mean return of "
-        "the batch collected with the current policy."
+        "batches n_min 5, ESS_min 20, features [1, s/20, (s/20)^2, (s/20)^3], theta_0 = 0. Metrics: mean return of "
+        "the batch collected with the current policy, and of the current policy on 100 fresh episodes every 50 target "
+        "episodes."
     ),
     env_id=MINIGOLF_ENV,
     learner_defaults={
@@ -727,6 +741,10 @@ MINIGOLF_SCENARIO = Scenario(
     higher_is_better=True,
     seconds_per_seed=230.0,
     evaluation_episodes=100,
+    evaluation_every=CURVE_EVALUATION_EVERY,
+    curve="eval_return",
+    thresholds=MINIGOLF_THRESHOLDS,
+    jumpstart_episodes=CURVE_EVALUATION_EVERY,
 )
 
 #: step sizes of the cart-pole and minigolf sweeps (each env with the paper's optimizer)
@@ -767,7 +785,7 @@ CARTPOLE_STEP_SIZES_SCENARIO = replace(
     description=(
         "The cart-pole setting of Fig. 2 (left) with exact densities: PD-MIS with the GPOMDP-iterate sources and "
         "without (sample reuse), each with one step or 'auto' offline steps per batch, and both GPOMDP controls, at "
-        "four SGD step sizes; metric: the mean return of the final policy on 100 fresh episodes."
+        "four SGD step sizes; metric: the current policy's mean return on 100 fresh episodes every 50 target episodes."
     ),
     sources={"gpomdp-iterates": _cartpole_sources()},
     variants=_sweep(
@@ -788,7 +806,7 @@ MINIGOLF_STEP_SIZES_SCENARIO = replace(
     description=(
         "The minigolf setting of Fig. 2 (right) with exact densities: PDCV with the fixed-policy sources and without "
         "(sample reuse), each with one step or 'auto' offline steps per batch, and both GPOMDP controls, at four Adam "
-        "step sizes; metric: the mean return of the final policy on 100 fresh episodes."
+        "step sizes; metric: the current policy's mean return on 100 fresh episodes every 50 target episodes."
     ),
     variants=_sweep(
         _model_free_sweep("PDCV", "fixed-policies", MINIGOLF_N_MIN), {"adam": MINIGOLF_STEP_SIZES}, "pdcv-ideal@adam-1e-02"
@@ -827,8 +845,9 @@ CARTPOLE_MLP_SCENARIO = replace(
         "sigma^2 = 0.1) instead of the linear one: 5 source tasks drawn per seed, behaviour policies = 10 iterates "
         "of a GPOMDP learner with the same network on each (batch 10, Adam 3e-3), 10 episodes each; PD-MIS and PDCV "
         "with these sources, PD-MIS without them (sample reuse) and both GPOMDP controls, at three Adam step sizes; "
-        "metric: the mean return of the final policy on 100 fresh episodes. With 1 249 coordinates the estimators "
-        "run in the surrogate form (PDCV and GPOMDP with a scalar baseline per step, see docs/mis_gpomdp.md)."
+        "metric: the current policy's mean return on 100 fresh episodes every 50 target episodes. With 1 249 "
+        "coordinates the estimators run in the surrogate form (PDCV and GPOMDP with a scalar baseline per step, see "
+        "docs/mis_gpomdp.md)."
     ),
     learner_defaults={
         **CARTPOLE_SCENARIO.learner_defaults,
@@ -872,7 +891,7 @@ DISCRETE_CARTPOLE_SCENARIO = replace(
         "categorical policy softmax(Theta s) (8 parameters, theta_0 = 0); 5 source tasks m ~ U[0.8, 1.2], "
         "l ~ U[0.3, 0.7] per seed, behaviour policies = 10 iterates of a GPOMDP learner on each (batch 10, Adam "
         "3e-2), 10 episodes each; PD-MIS and PDCV with these sources, PD-MIS sample reuse and both GPOMDP controls, "
-        "at four Adam step sizes; metric: the mean return of the final policy on 100 fresh episodes."
+        "at four Adam step sizes; metric: the current policy's mean return on 100 fresh episodes every 50 target episodes."
     ),
     env_id=DISCRETE_CARTPOLE_ENV,
     learner_defaults={**CARTPOLE_SCENARIO.learner_defaults, "optimizer": "adam"},

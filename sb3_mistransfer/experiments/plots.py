@@ -177,6 +177,52 @@ def plot_step_sizes(config: dict[str, Any], runs: dict[str, list[RunRecord]], pa
     return path
 
 
+def plot_transfer_curves(config: dict[str, Any], runs: dict[str, list[RunRecord]], path: Path) -> Path | None:
+    """
+    The learning curves behind the transfer metrics: one panel per transfer learner at its step chosen by area,
+    with every no-transfer learner (best GPOMDP, sample reuse) at theirs; mean and Student-t 95% band over seeds.
+
+    :return: ``path``, or None when the folder has no transfer learner or no curve to read
+    """
+    from sb3_mistransfer.experiments.transfer import curve_spec, learners, run_curve
+
+    spec = curve_spec(config)
+    if spec is None:
+        return None
+    found = learners(config, runs, spec)
+    transfer = [learner for learner in found if learner.transfer]
+    baselines = [learner for learner in found if not learner.transfer]
+    if not transfer:
+        return None
+    figure, axes = _figure(len(transfer))
+    names = [learner.name for learner in found]
+    colors = dict(zip(names, _colors(len(names)), strict=True))
+    for axis, learner in zip(axes, transfer, strict=True):
+        for shown in (learner, *baselines):
+            records = runs[shown.chosen]
+            values = np.array([run_curve(r, spec) for r in records])
+            values = np.where(np.isfinite(values), values, np.nan)  # a diverged seed leaves the band
+            band = t_band(values, spec.grid)
+            label = f"{config['variants'][shown.chosen]['label']} (n={len(records)})"
+            style = "-" if shown is learner else "--"
+            axis.plot(spec.grid, band.mean, style, color=colors[shown.name], label=label, lw=1.4)
+            if len(records) > 1:
+                axis.fill_between(spec.grid, band.low, band.high, color=colors[shown.name], alpha=0.15, lw=0)
+        for threshold in spec.thresholds:
+            axis.axhline(threshold, color="grey", lw=0.8, ls=":")
+        axis.set_title(learner.name, fontsize="small")
+        axis.set_xlabel("target episodes")
+        axis.set_ylabel(spec.column + (" (fresh episodes)" if spec.fresh else ""))
+        axis.legend(fontsize="x-small")
+        axis.grid(alpha=0.3)
+    figure.suptitle(
+        f"{config['scenario']}: each learner at its step size chosen by area; mean and Student-t 95% band", fontsize="medium"
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=DPI)
+    return path
+
+
 def plot_folder(folder: Path, out: Path | None = None, allow_incomplete: bool = False) -> Path:
     """
     Draw the figure of a results folder.
@@ -194,4 +240,4 @@ def plot_folder(folder: Path, out: Path | None = None, allow_incomplete: bool = 
     return plot_curves(config, runs, path)
 
 
-__all__ = ["plot_curves", "plot_folder", "plot_step_sizes", "step_size_points"]
+__all__ = ["plot_curves", "plot_folder", "plot_step_sizes", "plot_transfer_curves", "step_size_points"]

@@ -21,41 +21,16 @@ from typing import Any
 import numpy as np
 
 from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
-from sb3_mistransfer.experiments.plots import plot_folder, step_size_points
+from sb3_mistransfer.experiments.formatting import cell as _cell
+from sb3_mistransfer.experiments.formatting import fmt as _fmt
+from sb3_mistransfer.experiments.formatting import mean_pm as _mean_pm
+from sb3_mistransfer.experiments.formatting import table as _table
+from sb3_mistransfer.experiments.plots import plot_folder, plot_transfer_curves, step_size_points
 from sb3_mistransfer.experiments.results import LOG_FILE, RunRecord, load_results, mean_ci, value_at, variant_order
 from sb3_mistransfer.experiments.scenarios import ScenarioError
+from sb3_mistransfer.experiments.transfer import transfer_tables
 
 BLOCK = "<!-- results:{name}:{edge} -->"
-
-
-def _fmt(value: float, digits: int = 3) -> str:
-    """``digits`` significant digits (exponent notation only for very small or large magnitudes)."""
-    if not math.isfinite(value):
-        return "n/a"
-    if value != 0 and not 1e-3 <= abs(value) < 1e6:
-        return f"{value:.{digits - 1}e}"
-    return f"{value:.{max(digits - 1 - math.floor(math.log10(abs(value))), 0) if value else 0}f}"
-
-
-def _mean_pm(mean: float, half: float) -> str:
-    """``mean ± half`` with the half-width at two significant digits and the mean at the same decimal place."""
-    if half <= 0:
-        return f"{_fmt(mean)} ± 0"
-    decimals = 1 - math.floor(math.log10(half))
-    if decimals > 8:
-        return f"{_fmt(mean)} ± {_fmt(half, 2)}"
-    if decimals < 0:  # e.g. 1234 ± 150 -> 1230 ± 150
-        return f"{round(mean, decimals):.0f} ± {round(half, decimals):.0f}"
-    return f"{mean:.{decimals}f} ± {half:.{decimals}f}"
-
-
-def _cell(values: Sequence[float]) -> str:
-    mean, half, n = mean_ci(values)
-    if n == 0:
-        return "n/a"
-    if n == 1 or not math.isfinite(half):
-        return _fmt(mean)
-    return _mean_pm(mean, half)
 
 
 def window_for(config: dict[str, Any]) -> float:
@@ -79,12 +54,6 @@ def diverged(record: RunRecord) -> bool:
     return bool(finite.size >= 2 and finite[-1] > DIVERGENCE_FACTOR * finite[0])
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 def _is_baseline(meta: dict[str, Any], any_sources: bool) -> bool:
     if meta["kind"] != "learner":
         return False
@@ -106,6 +75,7 @@ class ScenarioReport:
     smoke: bool
     tables: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    figures: list[str] = field(default_factory=list)
 
 
 def curves_tables(config: dict[str, Any], runs: dict[str, list[RunRecord]]) -> list[tuple[str, str]]:
@@ -292,7 +262,9 @@ def build_report(folder: Path, allow_incomplete: bool = False) -> ScenarioReport
         seeds=seeds,
         smoke=bool(config["smoke"]),
     )
-    report.tables = step_size_tables(config, runs) if config["kind"] == "step-sizes" else curves_tables(config, runs)
+    # the transfer metrics first: they are what a learner is judged by (the others are the final point and diagnostics)
+    report.tables = transfer_tables(config, runs)
+    report.tables += step_size_tables(config, runs) if config["kind"] == "step-sizes" else curves_tables(config, runs)
     for key, reason in config.get("unavailable", {}).items():
         report.notes.append(f"Not run (unavailable in this version): `{key}`: {reason}")
     for key, records in runs.items():
@@ -327,6 +299,8 @@ def render(report: ScenarioReport, figure_link: str | None) -> str:
         report.description,
         "",
     ]
+    if report.figures:
+        parts += [f"![{report.name}: learning curves at the steps chosen by area]({report.figures[0]})", ""]
     if figure_link is not None:
         parts += [f"![{report.name}]({figure_link})", ""]
     for caption, table in report.tables:
@@ -377,6 +351,10 @@ def report_folders(
             figure_dir = figures if figures is not None else page.parent / "figures"
             png = plot_folder(Path(folder), figure_dir / f"{report.name}.png", allow_incomplete)
             link = Path(png).resolve().relative_to(page.parent.resolve()).as_posix()
+            config, runs = load_results(Path(folder), allow_incomplete)
+            curves = plot_transfer_curves(config, runs, figure_dir / f"{report.name}-curves.png")
+            if curves is not None:
+                report.figures.append(Path(curves).resolve().relative_to(page.parent.resolve()).as_posix())
         pairs.append((report, link))
         rendered.append(f"## {report.name}: {report.title} ({report.figure})\n\n" + render(report, link))
     if page is not None:

@@ -117,6 +117,10 @@ def _folder_config(scenario: Scenario, budget: int, smoke: bool, variants: Seque
         "headline": scenario.headline,
         "higher_is_better": scenario.higher_is_better,
         "checkpoints": list(scenario.checkpoints),
+        "curve": scenario.curve,
+        "thresholds": list(scenario.thresholds),
+        "jumpstart_episodes": scenario.jumpstart_episodes,
+        "evaluation_every": scenario.evaluation_every,
         "panels": [
             {"column": p.column, "ylabel": p.ylabel, "x": p.x, "log": p.log, "smooth": p.smooth} for p in scenario.panels
         ],

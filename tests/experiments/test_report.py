@@ -78,7 +78,7 @@ def test_headline_and_paired_tables(tmp_path: Path) -> None:
         "pdcv-sr": _meta("PDCV sample reuse", "PDCV", sources=False, role="control"),
     }
     report = build_report(_folder(tmp_path, variants, FINAL))
-    (_, headline), (_, sampling), (caption, paired) = report.tables
+    (_, headline), (_, sampling), (caption, paired) = report.tables[-3:]
     lines = {line.split(" | ")[0].strip("| "): line for line in headline.splitlines()[2:]}
     assert f"| 0.400 ± 0 | {_ci(FINAL['pdcv'])} | 0/4 |" in lines["PDCV"]  # after 5 episodes: 0.4 for every seed
     assert "| 1/4 |" in lines["PDCV sample reuse"]  # one run ended 3 times farther than it started
@@ -104,10 +104,39 @@ def test_step_size_tables(tmp_path: Path) -> None:
             variants[key] = {**_meta(group, "PDCV", False, learning_rate=rate, optimizer="sgd"), "group": group}
             finals[key] = runs
     report = build_report(_folder(tmp_path, variants, finals, kind="step-sizes"))
-    (_, sgd), (_, best) = report.tables
+    (_, sgd), (_, best) = report.tables[-2:]
     assert "[1/2]" in sgd and sgd.count("[0/2]") == 3  # the run ending at 1.5 diverged
     rows = {line.split(" | ")[0].strip("| "): line for line in best.splitlines()[2:]}
     assert "1e-04 (0.110)" in rows["PDCV"] and "1e-05 (0.220)" in rows["GPOMDP (batch 5)"]  # 0.825 mean at 1e-4
+
+
+def test_transfer_metrics_at_the_step_chosen_by_area(tmp_path: Path) -> None:
+    # every run: 0.5 for episodes 0-4, 0.4 for 5-9, its final value at 10 (grid 0 .. 10: 11 points)
+    finals = {"pdcv": FINAL["pdcv"], "g@1e-05": [0.30, 0.33, 0.41, 0.31], "g@1e-04": [0.35, 0.36, 0.2, 0.34]}
+    variants = {"pdcv": _meta("PDCV", "PDCV", sources=True)}
+    for key in ("g@1e-05", "g@1e-04"):
+        rate = float(key.split("@")[1])
+        variants[key] = {**_meta(f"GPOMDP, sgd {key[2:]}", "GPOMDP", False, learning_rate=rate), "group": "GPOMDP (batch 10)"}
+    folder = _folder(tmp_path, variants, finals)
+    config = json.loads((folder / "config.json").read_text())
+    write_text(folder / "config.json", json.dumps({**config, "thresholds": [0.35], "jumpstart_episodes": 5}))
+    report = build_report(folder)
+    (_, chosen), (_, paired), (_, best) = report.tables[:3]
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:] for line in chosen.splitlines()[2:]}
+    areas = {key: [(5 * 0.5 + 5 * 0.4 + f) / 11 for f in values] for key, values in finals.items()}
+    lowest = min(("g@1e-05", "g@1e-04"), key=lambda key: np.mean(areas[key]))  # the hand-written argmin
+    assert lowest == "g@1e-04" and rows["GPOMDP"][0] == "GPOMDP, sgd 1e-04"
+    assert rows["PDCV"][2] == _ci(areas["pdcv"]) and rows["GPOMDP"][2] == _ci(areas["g@1e-04"])
+    assert rows["PDCV"][3] == "0.400 ± 0"  # after 5 episodes
+    # within 0.35 for good: from 10 on when the final value is strictly below it, never otherwise
+    assert rows["PDCV"][4] == "10 (4/4)" and rows["GPOMDP"][4] == "> 10 (2/4)"
+    ratio = np.mean(areas["g@1e-04"]) / np.mean(areas["pdcv"])
+    assert rows["PDCV"][6] == f"{ratio:.2f}" and rows["GPOMDP"][6] == "n/a"
+    cells = paired.splitlines()[2].split(" | ")
+    differences = [b - a for a, b in zip(areas["pdcv"], areas["g@1e-04"], strict=True)]
+    assert cells[:2] == ["| PDCV", "GPOMDP"] and cells[2].startswith(_ci(differences))
+    # the per-metric best table: GPOMDP's lowest mean final over its grid (0.3125 at 1e-04, 0.3375 at 1e-05)
+    assert "0.312 (GPOMDP, sgd 1e-04)" in best
 
 
 def test_page_blocks_are_replaced_in_place(tmp_path: Path) -> None:

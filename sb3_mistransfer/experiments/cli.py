@@ -6,16 +6,19 @@ Command line of the paper's experiments::
                                               [--backend process|ray] [--variants KEY ...] [--smoke]
     python -m sb3_mistransfer.experiments plot DIR [--out FILE] [--partial]
     python -m sb3_mistransfer.experiments report DIR [DIR ...] [--page docs/results.md] [--partial]
+    python -m sb3_mistransfer.experiments compare ENV_ID --target JSON --sources JSON --behaviour JSON [...]
 
 ``run`` writes one CSV per (variant, seed) into DIR (default ``results/SCENARIO``) plus ``config.json``; finished
 runs are skipped, so an interrupted run is resumed by running the same command again.
 """
 
 import argparse
+import json
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from sb3_mistransfer.experiments.results import IncompleteResultsError
 from sb3_mistransfer.experiments.runner import BACKENDS, describe_summary, run_scenario, unavailable_reason
@@ -123,6 +126,90 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _json(text: str) -> object:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({error}): {text!r}") from error
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from sb3_mistransfer.experiments.compare import compare
+
+    settings = {
+        "target": args.target,
+        "source_tasks": args.sources,
+        "behaviour_params": args.behaviour,
+        "dataset": args.dataset,
+        "estimator": args.estimator,
+        "model_estimator": args.model_estimator,
+        "model_estimator_kwargs": args.model_estimator_kwargs,
+        "source_models": args.source_models,
+        "step_sizes": args.step_sizes,
+        "optimizer": args.optimizer,
+        "budget": args.budget,
+        "seeds": args.seeds,
+        "n_min": args.n_min,
+        "ess_min": args.ess_min,
+        "gpomdp_batch": args.gpomdp_batch,
+        "episodes_per_pair": args.episodes_per_pair,
+        "evaluation_every": args.evaluate_every,
+        "evaluation_episodes": args.evaluation_episodes,
+        "thresholds": args.threshold or (),
+        "policy_kwargs": args.policy_kwargs,
+    }
+    workers = (os.cpu_count() or 1) if args.workers is None else args.workers
+    result = compare(args.env_id, args.out, workers, args.backend, not args.no_progress, args.cache_dir, **settings)
+    print(result.text, end="")
+    print(f"results: {result.out} (python -m sb3_mistransfer.experiments report {result.out})")
+    return 0
+
+
+def _add_compare(commands: Any) -> None:
+    from sb3_mistransfer.experiments.compare import DEFAULTS
+
+    compare = commands.add_parser(
+        "compare",
+        help="does transfer help on your env? transfer, sample reuse and GPOMDP over seeds and a step grid",
+        description=(
+            "Runs a transfer learner, the same learner without sources (sample reuse) and GPOMDP on ENV_ID's target "
+            "task over a few seeds and a small step grid, chooses each learner's step once by the area under its "
+            "curve of fresh-episode returns, and prints the transfer metrics with paired 95%% confidence intervals."
+        ),
+    )
+    compare.add_argument("env_id", help="gymnasium id of the target and source tasks (e.g. Pendulum-v1)")
+    compare.add_argument("--target", type=_json, default={}, help="target task kwargs, JSON (e.g. '{\"g\": 10}')")
+    compare.add_argument("--sources", type=_json, default=None, help="source tasks' kwargs, a JSON list")
+    compare.add_argument("--behaviour", type=_json, default=None, help="behaviour policies' flat parameters, JSON")
+    compare.add_argument("--dataset", default=None, help="a saved source dataset (.npz) instead of --sources/--behaviour")
+    compare.add_argument("--estimator", default=DEFAULTS["estimator"], help="transfer estimator (default: %(default)s)")
+    compare.add_argument("--model-estimator", default=None, help="target-model estimator, e.g. gp (no exact densities)")
+    compare.add_argument("--model-estimator-kwargs", type=_json, default=None, help="its settings, JSON")
+    compare.add_argument("--source-models", choices=("known", "estimated"), default=None, help="source transition models")
+    compare.add_argument(
+        "--step-sizes", type=float, nargs="+", default=list(DEFAULTS["step_sizes"]), help="step grid (%(default)s)"
+    )
+    compare.add_argument("--optimizer", choices=("adam", "sgd"), default=DEFAULTS["optimizer"])
+    compare.add_argument("--seeds", type=int, default=DEFAULTS["seeds"], help="seeds (default: %(default)s)")
+    compare.add_argument("--budget", type=int, default=DEFAULTS["budget"], help="target episodes (%(default)s)")
+    compare.add_argument("--n-min", type=int, default=DEFAULTS["n_min"], help="MIS learners' minimum batch")
+    compare.add_argument("--ess-min", type=float, default=DEFAULTS["ess_min"], help="MIS learners' target ESS")
+    compare.add_argument("--gpomdp-batch", type=int, default=DEFAULTS["gpomdp_batch"], help="GPOMDP's batch")
+    compare.add_argument("--episodes-per-pair", type=int, default=DEFAULTS["episodes_per_pair"])
+    compare.add_argument("--evaluate-every", type=int, default=DEFAULTS["evaluation_every"], help="target episodes")
+    compare.add_argument("--evaluation-episodes", type=int, default=DEFAULTS["evaluation_episodes"])
+    compare.add_argument(
+        "--threshold", type=float, nargs="+", default=None, help="return thresholds (default: half-way to the best final)"
+    )
+    compare.add_argument("--policy-kwargs", type=_json, default=None, help="LinearPolicy kwargs, JSON")
+    compare.add_argument("--workers", type=int, default=None, help="parallel runs (default: the CPU count)")
+    compare.add_argument("--backend", choices=BACKENDS, default="process")
+    compare.add_argument("--out", default=None, help="results folder (default: results/compare-ENV_ID)")
+    compare.add_argument("--cache-dir", default=None, help="source dataset cache")
+    compare.add_argument("--no-progress", action="store_true", help="no progress output")
+    compare.set_defaults(func=_compare)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """:return: the argument parser of ``python -m sb3_mistransfer.experiments``."""
     parser = argparse.ArgumentParser(
@@ -165,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--figures", default=None, help="where the page's figures go (default: figures/ beside it)")
     report.add_argument("--partial", action="store_true", help="tabulate the complete runs even if some are missing")
     report.set_defaults(func=_report)
+    _add_compare(commands)
     return parser
 
 

@@ -8,11 +8,14 @@ at most 20 while the ESS stays above ``ess_min``, and ``"auto"``, the trust-boun
 """
 
 import argparse
+import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
-from sb3_mistransfer.experiments.lqg import PAPER_HYPERPARAMETERS, optimal_gain, paper_sources, run
+from sb3_mistransfer.experiments.lqg import PAPER_HYPERPARAMETERS, RunResult, optimal_gain, paper_sources, run
+from sb3_mistransfer.experiments.metrics import RunMetrics, metric_grid, run_metrics, step_curve
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -41,6 +44,44 @@ def learners(estimators: list[str], control_batch: int, offline: bool = True) ->
     return runs
 
 
+#: the main job's time-to-threshold band and jumpstart point (|theta - K*| starts at 0.515)
+THRESHOLD, JUMPSTART = 0.15, 10
+
+
+def curve_metrics(result: RunResult, episodes: int) -> RunMetrics:
+    """:return: the run's transfer metrics on the curve of |theta - K*| over 0 .. ``episodes`` target episodes."""
+    grid = metric_grid(episodes)
+    curve = step_curve(result.episodes.astype(float), result.distances, grid)
+    return run_metrics(grid, curve, (THRESHOLD,), JUMPSTART, higher_is_better=False)
+
+
+def _episodes(value: float, budget: int) -> str:
+    return f"{value:.0f}" if math.isfinite(value) else f"> {budget}"
+
+
+def transfer_line(rows: Sequence[tuple[str, bool, RunMetrics]], budget: int) -> str:
+    """
+    :param rows: (label, uses source data, metrics) of every run
+    :param budget: target episodes
+    :return: one line: what the best transfer run bought over the best run without sources (both by area)
+    """
+    transfer = [r for r in rows if r[1]]
+    others = [r for r in rows if not r[1]]
+    if not transfer or not others:
+        return "What transfer bought: nothing to compare (no run with sources, or none without)."
+    label, _, best = min(transfer, key=lambda r: r[2].area)
+    base_label, _, base = min(others, key=lambda r: r[2].area)
+    ratio = base.area / best.area if best.area > 0 else math.inf
+    t, t_base = best.times[THRESHOLD], base.times[THRESHOLD]
+    verb = "bought" if best.area < base.area else "did not buy anything"
+    return (
+        f"What transfer {verb} (one seed): {label} averages |theta - K*| = {best.area:.3f} over the "
+        f"{budget} target episodes against {base.area:.3f} for {base_label}, the best run without sources "
+        f"({ratio:.2f}x), and stays within {THRESHOLD} of K* after {_episodes(t, budget)} target episodes against "
+        f"{_episodes(t_base, budget)}."
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     """
     :param argv: command-line arguments (default: ``sys.argv``)
@@ -67,7 +108,8 @@ def main(argv: list[str] | None = None) -> None:
     sources = paper_sources(seed=args.seed)
     print(f"Collected sources in {time.perf_counter() - start:.1f} s: {sources}")
     results = []
-    for label, estimator, overrides in learners(args.estimators, args.control_batch, not args.no_offline):
+    runs = learners(args.estimators, args.control_batch, not args.no_offline)
+    for label, estimator, overrides in runs:
         print(f"\n{label}: learning on {args.episodes} target episodes")
         start = time.perf_counter()
         result = run(estimator, args.seed, args.episodes, sources=sources, progress_bar=not args.no_progress, **overrides)
@@ -79,6 +121,19 @@ def main(argv: list[str] | None = None) -> None:
     for label, result, elapsed in results:
         iterations = len(result.episodes) - 1
         print(f"  {label:>{width}}: |theta - K*| = {result.distances[-1]:.4f}   ({iterations} iterations, {elapsed:.1f} s)")
+    print(
+        f"\nTransfer metrics on the curve of |theta - K*| over 0-{args.episodes} target episodes (lower is better; "
+        f"area = mean over the episode counts; time = target episodes until within {THRESHOLD} of K* for good):"
+    )
+    rows = []
+    for (label, result, _), (_, estimator, _) in zip(results, runs, strict=True):
+        metrics = curve_metrics(result, args.episodes)
+        rows.append((label, estimator.upper() not in NO_TRANSFER_ESTIMATORS, metrics))
+        print(
+            f"  {label:>{width}}: area {metrics.area:.3f}, within {THRESHOLD} after "
+            f"{_episodes(metrics.times[THRESHOLD], args.episodes):>5} episodes, after {JUMPSTART} episodes "
+            f"{metrics.jumpstart:.3f}, final {metrics.final:.3f}"
+        )
     if args.control_batch > 0:
         print(
             f"\nGPOMDP (batch {args.control_batch}) takes one gradient step per {args.control_batch} episodes, as the "
@@ -92,6 +147,7 @@ def main(argv: list[str] | None = None) -> None:
             "batch is step-limited, so they gain much; at each learner's own best step size they end about as close as "
             "one-step PDCV, but never diverge (docs/results.md, lqr-offline-steps, 40 seeds)."
         )
+    print("\n" + transfer_line(rows, args.episodes))
 
 
 if __name__ == "__main__":

@@ -166,6 +166,7 @@ def plan_runs(
     variants: Sequence[str] | None = None,
     smoke: bool = False,
     cache_dir: Path | None = None,
+    definition: Scenario | None = None,
 ) -> RunPlan:
     """
     Plan a scenario's runs in ``out`` (nothing is run or written).
@@ -177,9 +178,10 @@ def plan_runs(
     :param variants: variant keys to run (default: all)
     :param smoke: smoke-test sources (tiny, meaningless numbers)
     :param cache_dir: source cache folder
+    :param definition: the scenario itself when ``name`` is not a registered one (sent to the workers with each job)
     :return: the plan
     """
-    scenario = resolve_scenario(name, smoke)
+    scenario = definition if definition is not None else resolve_scenario(name, smoke)
     n_seeds = scenario.seeds if seeds is None else int(seeds)
     budget = scenario.budget if budget is None else int(budget)
     if n_seeds < 1:
@@ -209,7 +211,7 @@ def plan_runs(
         run_list = [0] if variant.deterministic else list(range(n_seeds))
         config["runs"][variant.key] = sorted(set(config["runs"].get(variant.key, [])) | set(run_list))
         for seed in run_list:
-            job = RunJob(scenario.name, variant.key, seed, budget, smoke, cache)
+            job = RunJob(scenario.name, variant.key, seed, budget, smoke, cache, definition)
             path = run_path(out, variant.key, seed)
             if path.exists():
                 try:
@@ -230,7 +232,7 @@ def plan_runs(
     for key, seed in sorted(needed_sources):
         recipe = scenario.sources[key]
         if not cache_path(recipe, run_seeds(seed)[0], cache_dir).exists():
-            plan.source_jobs.append(SourceJob(scenario.name, key, seed, smoke, cache))
+            plan.source_jobs.append(SourceJob(scenario.name, key, seed, smoke, cache, definition))
     return plan
 
 
@@ -494,13 +496,14 @@ def run_scenario(
     smoke: bool = False,
     cache_dir: Path | None = None,
     progress: bool = True,
+    definition: Scenario | None = None,
 ) -> RunSummary:
     """
     Plan and run a scenario (see :func:`plan_runs` and :func:`execute_plan`).
 
     :return: the summary
     """
-    plan = plan_runs(name, out, seeds, budget, variants, smoke, cache_dir)
+    plan = plan_runs(name, out, seeds, budget, variants, smoke, cache_dir, definition)
     return execute_plan(plan, workers, backend, progress)
 
 

@@ -47,6 +47,7 @@ class RunJob:
     :param budget: target episodes
     :param smoke: use the scenario's shrunk smoke-test sources
     :param cache_dir: source cache folder (None: the default cache)
+    :param definition: the scenario itself when it is not a registered one (e.g. built by ``compare``)
     """
 
     scenario: str
@@ -55,6 +56,7 @@ class RunJob:
     budget: int
     smoke: bool = False
     cache_dir: str | None = None
+    definition: Scenario | None = None
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,7 @@ class SourceJob:
     seed: int
     smoke: bool = False
     cache_dir: str | None = None
+    definition: Scenario | None = None
 
 
 @dataclass
@@ -362,7 +365,7 @@ def execute(job: RunJob | SourceJob) -> Outcome:
 def _execute(job: RunJob | SourceJob, start: float, cpu_start: float) -> Outcome:
     try:
         _limit_threads()
-        scenario = resolve_scenario(job.scenario, job.smoke)
+        scenario = job.definition if job.definition is not None else resolve_scenario(job.scenario, job.smoke)
         if isinstance(job, SourceJob):
             source_seed, _ = run_seeds(job.seed)
             cache_dir = None if job.cache_dir is None else Path(job.cache_dir)

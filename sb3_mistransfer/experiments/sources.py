@@ -277,6 +277,35 @@ class GPOMDPIterates(SourceRecipe):
         return datasets[0].merge(*datasets[1:])
 
 
+@dataclass(frozen=True)
+class SavedDataset(SourceRecipe):
+    """
+    A dataset saved by ``TrajectoryDataset.save`` (the same for every seed), identified by its content's SHA-256.
+
+    :param env_id: gymnasium id of the target (the dataset's own tasks and behaviour policies are recorded in it)
+    :param path: the ``.npz`` file
+    :param digest: SHA-256 of the file (default: computed now; a changed file is then a different recipe)
+    """
+
+    env_id: str
+    path: str
+    digest: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.digest:
+            object.__setattr__(self, "digest", hashlib.sha256(Path(self.path).read_bytes()).hexdigest())
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": "saved-dataset", "env_id": self.env_id, "path": str(self.path), "sha256": self.digest}
+
+    def tasks(self, seed: int) -> list[dict[str, Any]]:
+        unique = {c.task_key: dict(c.task) for c in TrajectoryDataset.load(self.path).components}
+        return list(unique.values())
+
+    def build(self, seed: int) -> TrajectoryDataset:
+        return TrajectoryDataset.load(self.path)
+
+
 def recipe_key(recipe: SourceRecipe, seed: int) -> str:
     """:return: a short hash of everything that determines the dataset of ``recipe`` with ``seed``."""
     content = {
@@ -330,6 +359,7 @@ __all__ = [
     "FixedTasks",
     "GPOMDPIterates",
     "SampledTasks",
+    "SavedDataset",
     "SourceRecipe",
     "cache_path",
     "draw_tasks",

@@ -120,6 +120,16 @@ def test_main_job_runs_the_fair_control_and_names_every_run() -> None:
     ]  # fmt: skip
     assert "GPOMDP (batch 5) takes one gradient step per 5 episodes" in done.stdout
     assert "several steps per batch on all stored data" in done.stdout
+    metrics = done.stdout.split("Transfer metrics on the curve")[1].split("\n\n")[0].splitlines()[1:]
+    assert [line.split(":")[0].strip() for line in metrics] == labels
+    areas = {line.split(":")[0].strip(): float(line.split("area ")[1].split(",")[0]) for line in metrics}
+    last = done.stdout.rstrip().splitlines()[-1]
+    assert last.startswith("What transfer ")
+    # the line is computed from the metrics: the best run with sources by area against the best without
+    best = min(("PDCV", "PDCV, <= 20 offline steps", "PDCV, offline steps auto"), key=lambda k: areas[k])
+    base = min(("GPOMDP (batch 10)", "GPOMDP (batch 5)"), key=lambda k: areas[k])
+    assert f"{best} averages |theta - K*| = {areas[best]:.3f}" in last and f"for {base}, the best" in last
+    assert ("bought (one seed)" in last) == (areas[best] < areas[base])
 
 
 def test_main_job_without_the_control_and_with_bad_sizes() -> None:

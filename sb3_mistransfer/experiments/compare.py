@@ -175,7 +175,7 @@ def comparison_scenario(
 def default_threshold(config: Mapping[str, Any], found: Sequence[Learner], runs: Mapping[str, Any]) -> float:
     """
     The default return threshold: half-way from the initial policy's return (the mean of every run's first
-    evaluation) to the best learner's mean final return (each at its step chosen by area).
+    evaluation) to the best learner's mean final return (each at its step chosen by area), at 3 significant digits.
 
     :return: the threshold (NaN when no run has a finite curve)
     """
@@ -187,7 +187,7 @@ def default_threshold(config: Mapping[str, Any], found: Sequence[Learner], runs:
     finals = [f for f in finals if math.isfinite(f)]
     if not starts or not finals:
         return math.nan
-    return float((np.mean(starts) + max(finals)) / 2)
+    return float(f"{(np.mean(starts) + max(finals)) / 2:.3g}")  # a round number: it is a band, not a measurement
 
 
 @dataclass
@@ -241,9 +241,9 @@ def verdict(found: Sequence[Learner], higher_is_better: bool = True) -> str:
         "no significant difference": "makes no significant difference",
     }.get(difference.verdict, difference.verdict)
     return (
-        f"Transfer {words} here: {learner.name} vs {best.name} (the best learner without sources), area under the "
-        f"fresh-episode return curve {fmt(difference.mean)} ± {fmt(difference.half_width, 2)} per evaluation "
-        f"(paired over {difference.n} seeds, 95%; positive = transfer better)."
+        f"Transfer {words} here: {learner.name} minus {best.name} (the best learner without sources) in area "
+        f"(mean fresh-episode return over the budget): {fmt(difference.mean)} ± {fmt(difference.half_width, 2)} "
+        f"(paired over {difference.n} seeds, 95%)."
     )
 
 

@@ -79,7 +79,8 @@ def curve_spec(config: Mapping[str, Any]) -> CurveSpec | None:
         return getattr(scenario, key, default) if scenario is not None else default
 
     column = setting("curve", "") or config["headline"]
-    every = int(setting("evaluation_every", 0))
+    # not from the scenario: a folder without the key was evaluated on fresh episodes at its end only
+    every = int(config.get("evaluation_every", 0))
     budget = int(config["budget"])
     if column == EVALUATION and every < 1:
         return None

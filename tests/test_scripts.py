@@ -113,7 +113,7 @@ def test_sample_efficiency_help_gives_every_default(capsys: pytest.CaptureFixtur
 def test_main_job_runs_the_fair_control_and_names_every_run() -> None:
     done = _run("-m", "sb3_mistransfer.experiments.lqg_transfer", "--episodes", "20", "--no-progress")
     assert done.returncode == 0, done.stderr
-    result = done.stdout.split("Result after 20 target episodes (one seed):")[1]
+    result = done.stdout.split("Result after 20 target episodes (one seed):")[1].split("\nTransfer metrics")[0]
     labels = [line.split(":")[0].strip() for line in result.splitlines() if "|theta - K*|" in line]
     assert labels == [
         "PDCV", "GPOMDP (batch 10)", "GPOMDP (batch 5)", "PDCV, <= 20 offline steps", "PDCV, offline steps auto"

@@ -2,7 +2,9 @@
 Main job: a short PDCV transfer run on the 1-D LQG (the paper's setting, Section 6.1), compared on the same budget
 with GPOMDP as the paper runs it (batches of 10) and with GPOMDP taking as many gradient steps as PDCV (batches of
 ``n_min`` = 5, the fair control), then PDCV taking several steps per batch on all stored data (``offline_steps``:
-at most 20 while the ESS stays above ``ess_min``, and ``"auto"``, the trust-bound line search).
+at most 20 while the ESS stays above ``ess_min``, and ``"auto"``, the trust-bound line search). It prints the
+transfer metrics of every run's learning curve of |theta - K*| (area, episodes until within 0.15 for good, the value
+after 10 episodes and at the end) and ends with one line on what transfer bought, computed from them.
 
     python -m sb3_mistransfer.experiments.lqg_transfer [--episodes 500] [--seed 0] [--estimators PDCV GPOMDP]
 """
@@ -144,8 +146,8 @@ def main(argv: list[str] | None = None) -> None:
         print(
             "The offline-step runs take several steps per batch on all stored data (sources and past batches), at the "
             "same step size and on the same episodes budget. At this small step (the paper's SGD 1e-5) one step per "
-            "batch is step-limited, so they gain much; at each learner's own best step size they end about as close as "
-            "one-step PDCV, but never diverge (docs/results.md, lqr-offline-steps, 40 seeds)."
+            "batch is step-limited, so they gain much; docs/results.md (lqr-curves) compares every learner on its whole "
+            "learning curve at its own best step size, over several seeds."
         )
     print("\n" + transfer_line(rows, args.episodes))
 

@@ -142,7 +142,7 @@ def _merge_config(existing: dict[str, Any], new: dict[str, Any], out: Path) -> d
     for key, config in new["variants"].items():
         before = existing["variants"].get(key)
         if before is not None and result_config(before) != result_config(config):
-            changed = sorted(k for k in RESULT_FIELDS if before.get(k) != config[k])
+            changed = sorted(k for k in RESULT_FIELDS if before.get(k) != config.get(k))
             raise ScenarioError(
                 f"{out} holds runs of variant {key!r} with another configuration (differs in {changed}): "
                 "use another --out folder"

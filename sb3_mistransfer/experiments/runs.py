@@ -168,8 +168,9 @@ def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
         "env_kwargs": target_kwargs(scenario, variant),
         "sources": None if variant.sources is None else scenario.sources[variant.sources].config(),
         "evaluation_episodes": scenario.evaluation_episodes,
-        "evaluation_every": scenario.evaluation_every,
     }
+    if scenario.evaluation_every:  # only then: folders written before the fresh-episode curves stay resumable
+        config["evaluation_every"] = scenario.evaluation_every
     if variant.kind == "exact-gradient":
         config["params"] = {**exact_settings(scenario), **variant.params}
     else:
@@ -178,8 +179,8 @@ def variant_config(scenario: Scenario, variant: Variant) -> dict[str, Any]:
 
 
 def result_config(config: Mapping[str, Any]) -> dict[str, Any]:
-    """:return: the part of a variant's configuration that determines its results."""
-    return {key: config[key] for key in RESULT_FIELDS}
+    """:return: the part of a variant's configuration that determines its results (the fields it has)."""
+    return {key: config[key] for key in RESULT_FIELDS if key in config}
 
 
 def _plain(value: Any) -> Any:

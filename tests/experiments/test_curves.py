@@ -4,8 +4,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from sb3_mistransfer.experiments.runs import RunJob, learner_rows
-from sb3_mistransfer.experiments.scenarios import MINIGOLF_STEP_SIZES_SCENARIO, Variant
+from sb3_mistransfer.experiments.runs import RunJob, learner_rows, result_config, variant_config
+from sb3_mistransfer.experiments.scenarios import MINIGOLF_STEP_SIZES_SCENARIO, SCENARIOS, Variant
 
 #: a minigolf GPOMDP learner that hardly moves from an initial policy that putts far too hard: most episodes end
 #: after one or two strokes (-100 when the ball leaves the green), so a budget of env steps would hold ~10x more
@@ -42,3 +42,11 @@ def test_short_episodes_stop_at_the_budget_of_target_episodes_and_the_curve_is_o
     assert [r["eval_return"] for r in again if np.isfinite(r["eval_at"])] == [
         r["eval_return"] for r in rows if np.isfinite(r["eval_at"])
     ]
+
+
+def test_only_scenarios_with_fresh_episode_curves_add_them_to_the_run_identity() -> None:
+    # folders of the LQR scenarios written before the curves existed keep matching (they resume, not rerun)
+    lqr = SCENARIOS["lqr-transfer"]
+    assert "evaluation_every" not in result_config(variant_config(lqr, lqr.variants[0]))
+    minigolf = SCENARIOS["minigolf-step-sizes"]
+    assert result_config(variant_config(minigolf, minigolf.variants[0]))["evaluation_every"] == 50

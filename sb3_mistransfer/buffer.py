@@ -26,7 +26,7 @@ import numpy as np
 from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.common.episodes import EpisodeBatch
 from sb3_mistransfer.common.eviction import Eviction, validate_cap
-from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task
+from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS, CVGroups, MixtureCache, Task, check_cv_groups
 from sb3_mistransfer.common.policy_cache import CurrentPolicyCache
 from sb3_mistransfer.common.trajectory_storage import BehaviourCheck, RewardFn, TrajectoryStorage
 from sb3_mistransfer.common.transitions import TransitionModel
@@ -73,8 +73,7 @@ class TrajectoryBuffer(TrajectoryStorage):
         max_trajectories: int | None = None,
         max_components: int | None = None,
     ) -> None:
-        if cv_groups not in CV_GROUPINGS:
-            raise ValueError(f"unknown cv_groups {cv_groups!r}; expected one of {CV_GROUPINGS}")
+        check_cv_groups(cv_groups)
         self.max_trajectories, self.max_components = validate_cap(max_trajectories, max_components)
         super().__init__(horizon, obs_dim, action_dim, gamma, target_key, target_reward_fn, initial_capacity)
         self.cv_groups = cv_groups

@@ -26,7 +26,7 @@ of a fresh computation.
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -69,6 +69,16 @@ class _PreparedDensities:
     own_policy: np.ndarray  # (n_new, T)
     new_task: Task | None
     old_rows_new_task: np.ndarray | None  # (N, T) old rows under the new task's model
+
+
+def check_cv_groups(cv_groups: Any) -> CVGroups:
+    """
+    :param cv_groups: ``"task"``, ``"component"`` or ``"none"``
+    :return: it, checked
+    """
+    if cv_groups not in CV_GROUPINGS:
+        raise ValueError(f"unknown cv_groups {cv_groups!r}; expected one of {CV_GROUPINGS}")
+    return cv_groups
 
 
 def _family_batches(comps: list[StoredComponent]) -> list[list[StoredComponent]]:
@@ -116,9 +126,7 @@ class MixtureCache:
         model_resolver: Callable[[Component], TransitionModel],
         cv_groups: CVGroups = "task",
     ) -> None:
-        if cv_groups not in CV_GROUPINGS:
-            raise ValueError(f"unknown cv_groups {cv_groups!r}; expected one of {CV_GROUPINGS}")
-        self.storage = storage
+        self.storage = storage  # cv_groups was checked by the buffer (check_cv_groups)
         self.model_resolver = model_resolver
         self.cv_groups = cv_groups
         self.tasks: list[Task] = [Task(storage.target_key, target_model, is_target=True)]

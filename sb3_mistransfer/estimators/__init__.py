@@ -23,28 +23,33 @@ from sb3_mistransfer.estimators.gradients import (
     reinforce_gradient,
     trajectory_gradient,
 )
+from sb3_mistransfer.estimators.table import ESTIMATOR_SPECS, EstimatorSpec, estimator_spec
 from sb3_mistransfer.estimators.weights import log_balance_weights, mixture_control_variates, weights_from_log
 
-ESTIMATORS = ("IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV", "GPOMDP", "REINFORCE")
-PER_DECISION_ESTIMATORS = ("PD-IS", "PD-MIS", "PDCV", "GPOMDP")
-TRANSFER_ESTIMATORS = ("IS", "PD-IS", "MIS", "PD-MIS", "CV", "PDCV")
+# Views of the estimator table (kept for the public imports of these names).
+ESTIMATORS = tuple(ESTIMATOR_SPECS)
+PER_DECISION_ESTIMATORS = tuple(name for name, spec in ESTIMATOR_SPECS.items() if spec.per_decision)
+TRANSFER_ESTIMATORS = tuple(name for name, spec in ESTIMATOR_SPECS.items() if spec.transfer)
 #: estimators without transfer: they use the last target batch only
-NO_TRANSFER_ESTIMATORS = ("GPOMDP", "REINFORCE")
+NO_TRANSFER_ESTIMATORS = tuple(name for name, spec in ESTIMATOR_SPECS.items() if not spec.transfer)
 #: estimators with regression control variates (cross-fitting needs two trajectories per component)
-CONTROL_VARIATE_ESTIMATORS = ("CV", "PDCV")
+CONTROL_VARIATE_ESTIMATORS = tuple(name for name, spec in ESTIMATOR_SPECS.items() if spec.control_variates)
 
 __all__ = [
     "CONTROL_VARIATE_ESTIMATORS",
     "ESTIMATORS",
+    "ESTIMATOR_SPECS",
     "NO_TRANSFER_ESTIMATORS",
     "PER_DECISION_ESTIMATORS",
     "TRANSFER_ESTIMATORS",
+    "EstimatorSpec",
     "column_effective_sample_sizes",
     "component_folds",
     "cv_gradient",
     "defensive_batch_size",
     "effective_folds",
     "effective_sample_size",
+    "estimator_spec",
     "fit_residual_means",
     "fit_shared_design_residual_means",
     "gpomdp_gradient",

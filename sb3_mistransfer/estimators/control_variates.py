@@ -192,6 +192,100 @@ def fit_residual_means(
 SHARED_DESIGN_MIN_PROBLEMS = 3
 
 
+class ControlVariateProjection:
+    """
+    The shared control-variate columns of ``B`` blocks of regression problems, projected out once per split (fold):
+    every problem of block ``b`` regresses its target on ``[shared[b], own]`` with its own last column, so the
+    pseudo-inverse of ``shared[b]`` on each split's fitting rows serves all of them (Frisch-Waugh-Lovell). The
+    mixture control variates do not depend on the policy, so one projection serves every estimate on the same data
+    (the gradient's problems, the return estimate's, the trust bound's candidates). The coefficients are the
+    minimum-norm least-squares solutions (columns scaled to unit norm on the fitting rows, singular values below
+    ``1e-10`` of the largest dropped, as ``np.linalg.pinv``).
+
+    :param shared: ``(B, n, K)`` the shared columns of each block
+    :param component: component index per trajectory ``(n,)``
+    :param alpha: component proportions ``(M,)``
+    :param fit: ``"crossfit"`` (coefficients fitted on the other folds, held-out residuals) or ``"insample"``
+    :param n_folds: requested folds for cross-fitting
+    """
+
+    def __init__(
+        self, shared: np.ndarray, component: np.ndarray, alpha: np.ndarray, fit: CVFit = "crossfit", n_folds: int = 5
+    ) -> None:
+        n = shared.shape[1]
+        if n == 0:
+            raise ValueError("cannot estimate a gradient from zero trajectories")
+        if fit == "insample":
+            splits = [(np.ones(n, dtype=bool), np.ones(n, dtype=bool))]
+        elif fit == "crossfit":
+            folds_used = effective_folds(component, n_folds)
+            folds = component_folds(component, folds_used)
+            splits = [(folds != fold, folds == fold) for fold in range(folds_used)]
+        else:
+            raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
+        self.n, self.alpha = n, alpha
+        self.component = np.asarray(component)
+        self.splits = [_SplitProjection(shared, fitting, held_out, self.component) for fitting, held_out in splits]
+
+    def residuals(self, targets: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :param targets: ``(B, E, n)`` the targets of ``E`` problems per block
+        :param own: ``(B, E, n)`` each problem's own column
+        :return: ``(B, E)`` estimates ``mean(y - X beta)`` (held-out residuals per component recombined with
+            ``alpha`` and averaged over the folds) and ``(B, E, n)`` each trajectory's (held-out) residual
+        """
+        estimate = np.zeros(targets.shape[:2])
+        residuals = np.empty_like(targets)
+        for split in self.splits:
+            held = split.residuals(targets, own)
+            residuals[:, :, split.held_out] = held
+            estimate += _held_out_means(held, split.component, self.alpha)
+        return estimate / len(self.splits), residuals
+
+    def residual_means(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
+        """:return: the ``(B, E)`` estimates of :meth:`residuals`"""
+        estimate = np.zeros(targets.shape[:2])
+        for split in self.splits:
+            estimate += _held_out_means(split.residuals(targets, own), split.component, self.alpha)
+        return estimate / len(self.splits)
+
+
+class _SplitProjection:
+    """The pseudo-inverse of ``(B, n, K)`` shared columns on one split's fitting rows (see ControlVariateProjection)."""
+
+    def __init__(self, shared: np.ndarray, fitting: np.ndarray, held_out: np.ndarray, component: np.ndarray) -> None:
+        self.fitting, self.held_out, self.component = fitting, held_out, component[held_out]
+        psi = shared[:, fitting]  # (B, m, K)
+        norms = np.sqrt(np.einsum("bmk,bmk->bk", psi, psi))
+        self.scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
+        # The shared columns' SVD (unit-norm scaling) with np.linalg.pinv's cutoff: basis u of their span, and
+        # 1 / s on it (0 on the dropped directions)
+        u, singular, self.vt = np.linalg.svd(psi * self.scale[:, None, :], full_matrices=False)
+        largest = singular.max(axis=1, initial=0.0)
+        kept = singular > _RELATIVE_RANK_TOLERANCE * largest[:, None]
+        self.u = u * kept[:, None, :]
+        self.u_t = self.u.transpose(0, 2, 1)
+        self.inverse = np.divide(1.0, singular, out=np.zeros_like(singular), where=kept)
+        # an own column's direction outside the shared columns, in unit-norm scaling, against the solver's cutoff
+        self.cutoff = _RELATIVE_RANK_TOLERANCE * np.maximum(largest, 1.0)
+        self.held_shared_t = shared[:, held_out].transpose(0, 2, 1)  # (B, K, h)
+
+    def residuals(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
+        """:return: ``(B, E, h)`` held-out residuals of problems ``(B, E, n)`` fitted on the fitting rows"""
+        z, y = own[:, :, self.fitting], targets[:, :, self.fitting]
+        z_u, y_u = z @ self.u, y @ self.u  # (B, E, K) coordinates in the shared span
+        z_rest = z - z_u @ self.u_t
+        y_rest = y - y_u @ self.u_t
+        zz = np.sum(z_rest * z_rest, axis=2)
+        independent = zz > self.cutoff[:, None] ** 2 * np.sum(z * z, axis=2)
+        own_coef = np.where(independent, np.sum(z_rest * y_rest, axis=2) / np.where(independent, zz, 1.0), 0.0)
+        # the shared columns' coefficients pinv(psi) (y - own_coef z), back in the unscaled columns: (B, E, K)
+        shared_coef = (((y_u - own_coef[:, :, None] * z_u) * self.inverse[:, None, :]) @ self.vt) * self.scale[:, None, :]
+        return (
+            targets[:, :, self.held_out] - own_coef[:, :, None] * own[:, :, self.held_out] - shared_coef @ self.held_shared_t
+        )
+
+
 def fit_shared_design_residual_means(
     targets: np.ndarray,
     shared: np.ndarray,
@@ -204,10 +298,10 @@ def fit_shared_design_residual_means(
     """
     :func:`fit_residual_means` of problems whose designs share all columns but one: problem ``(b, e)`` regresses
     ``targets[b, e]`` on ``[shared[b], own[b, e]]``. The shared columns are projected out once per ``b`` and fold
-    (Frisch-Waugh-Lovell), so the factorisations do not grow with the number ``E`` of problems that share them; the
-    coefficients are the same minimum-norm solutions (columns scaled to unit norm on the fitting rows, singular
-    values below ``1e-10`` of the largest dropped). With fewer than :data:`SHARED_DESIGN_MIN_PROBLEMS` problems per
-    block the general solver (:func:`fit_residual_means`) runs instead.
+    (:class:`ControlVariateProjection`), so the factorisations do not grow with the number ``E`` of problems that
+    share them; the coefficients are the same minimum-norm solutions. With fewer than
+    :data:`SHARED_DESIGN_MIN_PROBLEMS` problems per block the general solver (:func:`fit_residual_means`) runs
+    instead (faster when the projection is used once).
 
     :param targets: ``(B, E, n)``
     :param shared: ``(B, n, K)`` the columns shared by the ``E`` problems of each ``b``
@@ -228,44 +322,32 @@ def fit_shared_design_residual_means(
             targets.reshape(-1, n), design.reshape(batches * problems, n, -1), component, alpha, fit, n_folds
         )
         return general.reshape(batches, problems)
-    if fit == "insample":
-        splits = [(np.ones(n, dtype=bool), np.ones(n, dtype=bool))]
-    elif fit == "crossfit":
-        folds_used = effective_folds(component, n_folds)
-        folds = component_folds(component, folds_used)
-        splits = [(folds != fold, folds == fold) for fold in range(folds_used)]
-    else:
-        raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
-    estimate = np.zeros(targets.shape[:2])
-    for fitting, held_out in splits:
-        psi = shared[:, fitting]  # (B, m, K)
-        norms = np.sqrt(np.einsum("bmk,bmk->bk", psi, psi))
-        scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
-        # The shared columns' SVD (unit-norm scaling) with np.linalg.pinv's cutoff: basis u of their span, and
-        # 1 / s on it (0 on the dropped directions)
-        u, singular, vt = np.linalg.svd(psi * scale[:, None, :], full_matrices=False)
-        largest = singular.max(axis=1, initial=0.0)
-        kept = singular > _RELATIVE_RANK_TOLERANCE * largest[:, None]
-        u = u * kept[:, None, :]
-        inverse = np.divide(1.0, singular, out=np.zeros_like(singular), where=kept)
-        z, y = own[:, :, fitting], targets[:, :, fitting]
-        z_u, y_u = z @ u, y @ u  # (B, E, K) coordinates in the shared span
-        z_rest = z - z_u @ u.transpose(0, 2, 1)
-        y_rest = y - y_u @ u.transpose(0, 2, 1)
-        zz = np.sum(z_rest * z_rest, axis=2)
-        # z's direction outside the shared columns, in unit-norm scaling, against the solver's rank cutoff
-        cutoff = _RELATIVE_RANK_TOLERANCE * np.maximum(largest, 1.0)
-        independent = zz > cutoff[:, None] ** 2 * np.sum(z * z, axis=2)
-        own_coef = np.where(independent, np.sum(z_rest * y_rest, axis=2) / np.where(independent, zz, 1.0), 0.0)
-        # the shared columns' coefficients pinv(psi) (y - own_coef z), back in the unscaled columns: (B, E, K)
-        shared_coef = (((y_u - own_coef[:, :, None] * z_u) * inverse[:, None, :]) @ vt) * scale[:, None, :]
-        residuals = (
-            targets[:, :, held_out]
-            - own_coef[:, :, None] * own[:, :, held_out]
-            - shared_coef @ shared[:, held_out].transpose(0, 2, 1)
-        )
-        estimate += _held_out_means(residuals, component[held_out], alpha)
-    return estimate / len(splits)
+    return ControlVariateProjection(shared, component, alpha, fit, n_folds).residual_means(targets, own)
+
+
+def control_variate_projection(
+    cv_columns: np.ndarray,
+    alpha_groups: np.ndarray,
+    component: np.ndarray,
+    alpha: np.ndarray,
+    fit: CVFit = "crossfit",
+    n_folds: int = 5,
+) -> ControlVariateProjection:
+    """
+    The projection of the mixture control variates of every regressed time step, for :func:`cv_gradient`,
+    :func:`pdcv_gradient` and the return estimates (``projection=``).
+
+    :param cv_columns: mixture control variates ``(n, T', K)``: every step ``(n, T, K)`` for the per-decision
+        estimators, the last one ``(n, 1, K)`` for CV
+    :param alpha_groups: group proportions ``(K,)`` (to drop the collinear column)
+    :param component: component index per trajectory ``(n,)``
+    :param alpha: component proportions ``(M,)``
+    :param fit: ``"crossfit"`` or ``"insample"``
+    :param n_folds: folds for cross-fitting
+    :return: one block per time step
+    """
+    psi = drop_dependent_column(np.asarray(cv_columns, dtype=np.float64), alpha_groups)
+    return ControlVariateProjection(psi.transpose(1, 0, 2), component, alpha, fit, n_folds)
 
 
 def cv_gradient(
@@ -278,6 +360,7 @@ def cv_gradient(
     alpha: np.ndarray,
     fit: CVFit = "crossfit",
     n_folds: int = 5,
+    projection: ControlVariateProjection | None = None,
 ) -> np.ndarray:
     """
     MIS estimator with regression control variates (eq. 8).
@@ -293,10 +376,14 @@ def cv_gradient(
     :param alpha: component proportions ``(M,)``
     :param fit: ``"crossfit"`` or ``"insample"``
     :param n_folds: folds for cross-fitting
+    :param projection: :func:`control_variate_projection` of ``cv_columns[:, None]`` with these settings, when
+        computed already (it is shared with the return estimate on the same data)
     :return: gradient estimate ``(d,)``
     """
     weighted_scores = (weights[:, None] * score_sums).T  # (d, n)
     targets = weighted_scores * returns[None, :]
+    if projection is not None:
+        return projection.residual_means(targets[None], weighted_scores[None])[0]
     psi = drop_dependent_column(cv_columns, alpha_groups)
     return fit_shared_design_residual_means(targets[None], psi[None], weighted_scores[None], component, alpha, fit, n_folds)[0]
 
@@ -311,6 +398,7 @@ def pdcv_gradient(
     alpha: np.ndarray,
     fit: CVFit = "crossfit",
     n_folds: int = 5,
+    projection: ControlVariateProjection | None = None,
 ) -> np.ndarray:
     """
     Per-decision MIS estimator with control variates: one regression per (t, d), summed over t.
@@ -328,10 +416,14 @@ def pdcv_gradient(
     :param alpha: component proportions ``(M,)``
     :param fit: ``"crossfit"`` or ``"insample"``
     :param n_folds: folds for cross-fitting
+    :param projection: :func:`control_variate_projection` of ``cv_columns`` with these settings, when computed
+        already (it is shared with the return estimate on the same data)
     :return: gradient estimate ``(d,)``
     """
     weighted_scores = weights[:, :, None] * cumulative_scores  # (n, T, d)
     targets = weighted_scores * discounted_rewards[:, :, None]
+    if projection is not None:
+        return projection.residual_means(targets.transpose(1, 2, 0), weighted_scores.transpose(1, 2, 0)).sum(axis=0)
     psi = drop_dependent_column(cv_columns, alpha_groups)  # (n, T, K')
     # Problems indexed by (t, d), sharing the control variates of step t: targets and own columns (T, d, n).
     per_problem = fit_shared_design_residual_means(

@@ -15,7 +15,12 @@ deviation of the ``y_i`` over ``sqrt(n)``:
 
 import numpy as np
 
-from sb3_mistransfer.estimators.control_variates import CVFit, drop_dependent_column, fit_residuals
+from sb3_mistransfer.estimators.control_variates import (
+    ControlVariateProjection,
+    CVFit,
+    drop_dependent_column,
+    fit_residuals,
+)
 
 #: ``(estimate, standard error)``
 ReturnEstimate = tuple[float, float]
@@ -60,6 +65,7 @@ def cv_return(
     alpha: np.ndarray,
     fit: CVFit = "crossfit",
     n_folds: int = 5,
+    projection: ControlVariateProjection | None = None,
 ) -> ReturnEstimate:
     """
     MIS estimate with regression control variates: ``y = w R``, ``X = [psi_1 .. psi_K, w - 1]``.
@@ -72,11 +78,13 @@ def cv_return(
     :param alpha: component proportions ``(M,)``
     :param fit: ``"crossfit"`` or ``"insample"``
     :param n_folds: folds for cross-fitting
+    :param projection: the control-variate projection of ``cv_columns[:, None]`` with these settings, when computed
+        already (:func:`~sb3_mistransfer.estimators.control_variates.control_variate_projection`)
     :return: estimate and standard error
     """
     return pdcv_return(
         np.asarray(weights)[:, None], np.asarray(returns)[:, None], np.asarray(cv_columns)[:, None, :],
-        alpha_groups, component, alpha, fit, n_folds,
+        alpha_groups, component, alpha, fit, n_folds, projection,
     )  # fmt: skip
 
 
@@ -89,6 +97,7 @@ def pdcv_return(
     alpha: np.ndarray,
     fit: CVFit = "crossfit",
     n_folds: int = 5,
+    projection: ControlVariateProjection | None = None,
 ) -> ReturnEstimate:
     """
     Per-decision MIS estimate with control variates: one regression per time step, ``y_i = w_{i,t} gamma^t
@@ -102,10 +111,15 @@ def pdcv_return(
     :param alpha: component proportions ``(M,)``
     :param fit: ``"crossfit"`` or ``"insample"``
     :param n_folds: folds for cross-fitting
+    :param projection: the control-variate projection of ``cv_columns`` with these settings, when computed already
+        (shared with the gradient: :func:`~sb3_mistransfer.estimators.control_variates.control_variate_projection`)
     :return: estimate and standard error (of the per-trajectory sums of residuals)
     """
     weights = np.asarray(weights, dtype=np.float64)
     targets = (weights * np.asarray(discounted_rewards, dtype=np.float64)).T  # (T, n)
+    if projection is not None:
+        per_step, held_out = projection.residuals(targets[:, None], (weights.T - 1.0)[:, None])
+        return float(per_step.sum()), _mean_and_error(held_out[:, 0].sum(axis=0))[1]
     psi = drop_dependent_column(np.asarray(cv_columns, dtype=np.float64), alpha_groups).transpose(1, 0, 2)  # (T, n, K')
     design = np.concatenate([psi, (weights.T - 1.0)[:, :, None]], axis=2)
     estimates, residuals = fit_residuals(targets, design, component, alpha, fit, n_folds)

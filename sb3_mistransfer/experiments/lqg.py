@@ -9,7 +9,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer.dataset import TrajectoryDataset, collect_dataset
-from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators.table import is_on_policy_estimator
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 
 ENV_ID = "mistransfer/LQG1D-v0"
@@ -120,7 +120,7 @@ def run(
     :return: the distance curve
     """
     params = {**PAPER_HYPERPARAMETERS, **kwargs}
-    transfer = estimator.upper() not in NO_TRANSFER_ESTIMATORS
+    transfer = not is_on_policy_estimator(estimator)
     model = MISGPOMDP(
         "LinearPolicy",
         ENV_ID,

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators.table import is_on_policy_estimator
 from sb3_mistransfer.experiments.formatting import cell as _cell
 from sb3_mistransfer.experiments.formatting import fmt as _fmt
 from sb3_mistransfer.experiments.formatting import mean_pm as _mean_pm
@@ -57,7 +57,7 @@ def diverged(record: RunRecord) -> bool:
 def _is_baseline(meta: dict[str, Any], any_sources: bool) -> bool:
     if meta["kind"] != "learner":
         return False
-    if str(meta["params"].get("estimator", "")).upper() in NO_TRANSFER_ESTIMATORS:
+    if is_on_policy_estimator(meta["params"].get("estimator", "")):
         return True
     return any_sources and meta["sources"] is None
 

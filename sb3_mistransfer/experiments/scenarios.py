@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators.table import is_on_policy_estimator
 from sb3_mistransfer.experiments.sources import FixedTasks, GPOMDPIterates, SampledTasks, SourceRecipe
 
 
@@ -167,7 +167,7 @@ class Scenario:
             class name, when the scenario's learners are not ``LinearPolicy``: see :meth:`learner`)
         """
         params = {**self.learner_defaults, **variant.params, "estimator": variant.estimator}
-        if variant.estimator.upper() in NO_TRANSFER_ESTIMATORS:
+        if is_on_policy_estimator(variant.estimator):
             for name in ("n_min", "ess_min", "model_estimator", "model_estimator_kwargs", "source_models"):
                 params.pop(name, None)
             params["adaptive_batch"] = False

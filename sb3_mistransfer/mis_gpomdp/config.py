@@ -1,18 +1,20 @@
 """Names and checks of MISGPOMDP's hyper-parameters."""
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_normalize
 
 from sb3_mistransfer.common.eviction import validate_cap
-from sb3_mistransfer.common.mixture_cache import CV_GROUPINGS
+from sb3_mistransfer.common.mixture_cache import check_cv_groups
 from sb3_mistransfer.common.spaces import check_source_spaces
 from sb3_mistransfer.common.tasks import first_env_attr
 from sb3_mistransfer.common.validation import positive_int
-from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS, ESTIMATORS, TRANSFER_ESTIMATORS
-from sb3_mistransfer.mis_gpomdp.offline import offline_settings
+from sb3_mistransfer.estimators.table import canonical_name, estimator_spec
+from sb3_mistransfer.mis_gpomdp.offline import OfflineSettings, offline_settings
 from sb3_mistransfer.models import make_model_estimator
 from sb3_mistransfer.models.pseudo_likelihood import check_pseudo_likelihood_std
 from sb3_mistransfer.models.source_models import source_model_settings
@@ -27,7 +29,6 @@ DEFAULT_OPTIMIZER = "adam"
 CV_FITS = ("crossfit", "insample")
 BASELINES = ("loo", "insample", "none")
 SOURCE_MODELS = ("known", "estimated")
-_ESTIMATOR_ALIASES = {name.replace("-", ""): name for name in ESTIMATORS}
 
 
 def min_batch_episodes(estimator: str, cv_fit: str) -> int:
@@ -40,7 +41,7 @@ def min_batch_episodes(estimator: str, cv_fit: str) -> int:
     :param cv_fit: ``"crossfit"`` or ``"insample"``
     :return: the smallest valid ``n_min`` (adaptive batches) or ``batch_episodes`` (fixed batches)
     """
-    return 2 if estimator in CONTROL_VARIATE_ESTIMATORS and cv_fit == "crossfit" else 1
+    return estimator_spec(estimator).min_batch_episodes(cv_fit)
 
 
 def default_adaptive_batch(estimator: str) -> bool:
@@ -49,7 +50,7 @@ def default_adaptive_batch(estimator: str) -> bool:
     :return: what ``adaptive_batch=None`` means: adaptive batches for the transfer estimators (the ESS needs
         importance weights), fixed ones for GPOMDP and REINFORCE
     """
-    return estimator in TRANSFER_ESTIMATORS
+    return estimator_spec(estimator).transfer
 
 
 def largest_batch_episodes(adaptive_batch: bool, n_min: int, ess_min: float, batch_episodes: int) -> int:
@@ -74,12 +75,7 @@ def normalize_estimator(name: str) -> str:
     :param name: estimator name
     :return: one of :data:`sb3_mistransfer.estimators.ESTIMATORS`
     """
-    if not isinstance(name, str):
-        raise TypeError(f"estimator must be a string, got {type(name).__name__}")
-    key = name.upper().replace("_", "").replace("-", "").replace(" ", "")
-    if key not in _ESTIMATOR_ALIASES:
-        raise ValueError(f"unknown estimator {name!r}; expected one of {ESTIMATORS}")
-    return _ESTIMATOR_ALIASES[key]
+    return canonical_name(name)
 
 
 def _positive_int(name: str, value: Any) -> int:
@@ -138,100 +134,146 @@ def optimizer_class(optimizer: str | None, policy_kwargs: dict[str, Any] | None)
     return chosen
 
 
-def _check_batch_settings(model: "MISGPOMDP") -> None:
-    for name in ("n_min", "batch_episodes", "max_batch_episodes", "cv_folds"):
-        setattr(model, name, _positive_int(name, getattr(model, name)))
-    if not _finite_number(model.ess_min) or model.ess_min <= 0:
-        raise ValueError(f"ess_min must be a positive number, got {model.ess_min!r}")
-    if model.adaptive_batch and model.n_min > model.max_batch_episodes:
+@dataclass(frozen=True)
+class Hyperparameters:
+    """
+    The learner's hyper-parameters after :func:`check_hyperparameters`: checked alone and in combination, names
+    normalised, integers as ints, the offline-step settings parsed.
+    """
+
+    estimator: str
+    optimizer: str | None
+    adaptive_batch: bool
+    n_min: int
+    batch_episodes: int
+    max_batch_episodes: int
+    cv_folds: int
+    max_trajectories: int | None
+    max_components: int | None
+    offline: OfflineSettings
+    horizon: int | None
+
+
+def _check_batch_settings(
+    estimator: str, adaptive_batch: bool, n_min: int, ess_min: Any, max_batch_episodes: int, batch_episodes: int,
+    cv_fit: str, cv_folds: int,
+) -> None:  # fmt: skip
+    if not _finite_number(ess_min) or ess_min <= 0:
+        raise ValueError(f"ess_min must be a positive number, got {ess_min!r}")
+    if adaptive_batch and n_min > max_batch_episodes:
         raise ValueError(
-            f"n_min={model.n_min} exceeds max_batch_episodes={model.max_batch_episodes}: every adaptive batch holds at "
+            f"n_min={n_min} exceeds max_batch_episodes={max_batch_episodes}: every adaptive batch holds at "
             "least n_min and at most max_batch_episodes episodes"
         )
-    fewest = min_batch_episodes(model.estimator, model.cv_fit)
+    fewest = min_batch_episodes(estimator, cv_fit)
     if fewest > 1:  # cross-fitted control variates
-        if model.cv_folds < 2:
-            raise ValueError(f"cv_fit='crossfit' needs cv_folds >= 2, got cv_folds={model.cv_folds}")
-        smallest, name = (model.n_min, "n_min") if model.adaptive_batch else (model.batch_episodes, "batch_episodes")
+        if cv_folds < 2:
+            raise ValueError(f"cv_fit='crossfit' needs cv_folds >= 2, got cv_folds={cv_folds}")
+        smallest, name = (n_min, "n_min") if adaptive_batch else (batch_episodes, "batch_episodes")
         if smallest < fewest:
             raise ValueError(
-                f"{name}={smallest} with estimator={model.estimator!r} and cv_fit='crossfit': cross-fitted control "
+                f"{name}={smallest} with estimator={estimator!r} and cv_fit='crossfit': cross-fitted control "
                 f"variates need at least {fewest} episodes in every batch; use {name} >= {fewest} or cv_fit='insample'"
             )
 
 
-def _validate_cap(model: "MISGPOMDP") -> None:
+def _check_cap(max_trajectories: int | None, adaptive_batch: bool, n_min: int, ess_min: float, batch_episodes: int) -> None:
     """The cap on the stored data must hold at least the largest batch an iteration can collect (never evicted)."""
-    model.max_trajectories, model.max_components = validate_cap(model.max_trajectories, model.max_components)
-    if model.max_trajectories is None:
+    if max_trajectories is None:
         return
-    largest = largest_batch_episodes(bool(model.adaptive_batch), model.n_min, model.ess_min, model.batch_episodes)
-    if model.adaptive_batch:
-        source = f"max(n_min={model.n_min}, ess_min={model.ess_min})"
-    else:
-        source = f"batch_episodes={model.batch_episodes}"
-    if model.max_trajectories < largest:
+    largest = largest_batch_episodes(adaptive_batch, n_min, ess_min, batch_episodes)
+    source = f"max(n_min={n_min}, ess_min={ess_min})" if adaptive_batch else f"batch_episodes={batch_episodes}"
+    if max_trajectories < largest:
         raise ValueError(
-            f"max_trajectories={model.max_trajectories} is smaller than the largest batch an iteration can collect "
+            f"max_trajectories={max_trajectories} is smaller than the largest batch an iteration can collect "
             f"({source} = {largest}); the current batch is never evicted"
         )
 
 
-def _validate_source_models(model: "MISGPOMDP") -> None:
-    if model.source_models not in SOURCE_MODELS:
-        raise ValueError(f"unknown source_models {model.source_models!r}; expected one of {SOURCE_MODELS}")
-    if model.source_model_kwargs is not None:
-        if model.source_models != "estimated":
+def _validate_source_models(source_models: Any, source_model_kwargs: Any) -> None:
+    if source_models not in SOURCE_MODELS:
+        raise ValueError(f"unknown source_models {source_models!r}; expected one of {SOURCE_MODELS}")
+    if source_model_kwargs is not None:
+        if source_models != "estimated":
             raise ValueError("source_model_kwargs is only used with source_models='estimated'")
-        if not isinstance(model.source_model_kwargs, dict):
-            raise TypeError(f"source_model_kwargs must be a dict, got {type(model.source_model_kwargs).__name__}")
-    if model.source_models == "estimated":
-        source_model_settings(model.source_model_kwargs)
+        if not isinstance(source_model_kwargs, dict):
+            raise TypeError(f"source_model_kwargs must be a dict, got {type(source_model_kwargs).__name__}")
+    if source_models == "estimated":
+        source_model_settings(source_model_kwargs)
 
 
-def validate_hyperparameters(model: "MISGPOMDP") -> None:
+def check_hyperparameters(
+    *,
+    estimator: Any,
+    optimizer: Any,
+    policy_kwargs: Any,
+    learning_rate: Any,
+    adaptive_batch: Any,
+    n_min: Any,
+    ess_min: Any,
+    batch_episodes: Any,
+    max_batch_episodes: Any,
+    cv_fit: Any,
+    cv_folds: Any,
+    cv_groups: Any,
+    baseline: Any,
+    dense_scores: Any,
+    max_trajectories: Any,
+    max_components: Any,
+    model_estimator: Any,
+    model_estimator_kwargs: Any,
+    source_models: Any,
+    source_model_kwargs: Any,
+    pseudo_likelihood_std: Any,
+    offline_steps: Any,
+    offline_kwargs: Any,
+    gamma: Any,
+    horizon: Any,
+) -> Hyperparameters:
     """
-    Check every hyper-parameter of ``model``, alone and in combination, and normalise names in place (estimator,
-    optimizer), so that a bad configuration fails at construction with a message naming the parameters.
+    Check every hyper-parameter of a learner (the constructor's arguments of the same names), alone and in
+    combination, so that a bad configuration fails at construction with a message naming the parameters.
 
-    :param model: the algorithm, before its model is set up
+    :return: the normalised values (estimator and optimizer names, integers, the parsed offline settings)
     """
-    model.estimator = normalize_estimator(model.estimator)
-    policy_kwargs = model.policy_kwargs
+    estimator = normalize_estimator(estimator)
+    spec = estimator_spec(estimator)
     if policy_kwargs is not None and not isinstance(policy_kwargs, dict):
         raise TypeError(f"policy_kwargs must be a dict, got {type(policy_kwargs).__name__}")
-    optimizer_class(model.optimizer, policy_kwargs)
-    if model.optimizer is not None:
-        model.optimizer = model.optimizer.lower()
-    _check_learning_rate_argument(model.learning_rate)
-    transfer = model.estimator in TRANSFER_ESTIMATORS
-    if model.adaptive_batch is None:
-        model.adaptive_batch = default_adaptive_batch(model.estimator)
-    if not isinstance(model.adaptive_batch, bool | np.bool_):
-        raise ValueError(f"adaptive_batch must be True, False or None, got {model.adaptive_batch!r}")
-    if model.adaptive_batch and not transfer:
+    optimizer_class(optimizer, policy_kwargs)
+    if optimizer is not None:
+        optimizer = optimizer.lower()
+    _check_learning_rate_argument(learning_rate)
+    if adaptive_batch is None:
+        adaptive_batch = spec.transfer
+    if not isinstance(adaptive_batch, bool | np.bool_):
+        raise ValueError(f"adaptive_batch must be True, False or None, got {adaptive_batch!r}")
+    if adaptive_batch and not spec.transfer:
         raise ValueError(
-            f"adaptive_batch=True needs importance weights; estimator {model.estimator} uses the last batch only "
+            f"adaptive_batch=True needs importance weights; estimator {estimator} uses the last batch only "
             "(set batch_episodes instead)"
         )
-    if model.cv_fit not in CV_FITS:
-        raise ValueError(f"unknown cv_fit {model.cv_fit!r}; expected one of {CV_FITS}")
-    if model.cv_groups not in CV_GROUPINGS:
-        raise ValueError(f"unknown cv_groups {model.cv_groups!r}; expected one of {CV_GROUPINGS}")
-    if model.baseline not in BASELINES:
-        raise ValueError(f"unknown baseline {model.baseline!r}; expected one of {BASELINES}")
-    if model.dense_scores is not None and not isinstance(model.dense_scores, bool):
-        raise ValueError(f"dense_scores must be True, False or None (automatic), got {model.dense_scores!r}")
-    _check_batch_settings(model)
-    _validate_cap(model)
+    if cv_fit not in CV_FITS:
+        raise ValueError(f"unknown cv_fit {cv_fit!r}; expected one of {CV_FITS}")
+    check_cv_groups(cv_groups)
+    if baseline not in BASELINES:
+        raise ValueError(f"unknown baseline {baseline!r}; expected one of {BASELINES}")
+    if dense_scores is not None and not isinstance(dense_scores, bool):
+        raise ValueError(f"dense_scores must be True, False or None (automatic), got {dense_scores!r}")
+    n_min, batch_episodes = _positive_int("n_min", n_min), _positive_int("batch_episodes", batch_episodes)
+    max_batch_episodes, cv_folds = _positive_int("max_batch_episodes", max_batch_episodes), _positive_int("cv_folds", cv_folds)
+    adaptive = bool(adaptive_batch)
+    _check_batch_settings(estimator, adaptive, n_min, ess_min, max_batch_episodes, batch_episodes, cv_fit, cv_folds)
+    max_trajectories, max_components = validate_cap(max_trajectories, max_components)
+    _check_cap(max_trajectories, adaptive, n_min, ess_min, batch_episodes)
     # Rejects unknown or unavailable names even when the estimator does not use a target model (GPOMDP).
-    make_model_estimator(model.model_estimator, model.model_estimator_kwargs)
-    _validate_source_models(model)
-    check_pseudo_likelihood_std(model.pseudo_likelihood_std)
-    offline = offline_settings(model.offline_steps, model.offline_kwargs)
-    if offline.steps != 1 and not transfer:
+    make_model_estimator(model_estimator, model_estimator_kwargs)
+    _validate_source_models(source_models, source_model_kwargs)
+    check_pseudo_likelihood_std(pseudo_likelihood_std)
+    offline = offline_settings(offline_steps, offline_kwargs)
+    if offline.steps != 1 and not spec.transfer:
         raise ValueError(
-            f"offline_steps={model.offline_steps!r} needs an estimator that reweights stored data; {model.estimator} "
+            f"offline_steps={offline_steps!r} needs an estimator that reweights stored data; {estimator} "
             "uses each batch once (it has nothing to reuse). For several steps on the last batch only (as PPO does), "
             "use estimator='PD-IS' with max_components=1 and offline_steps"
         )
@@ -240,21 +282,42 @@ def validate_hyperparameters(model: "MISGPOMDP") -> None:
             "offline_steps='auto' searches the policy's mean parameters at a fixed std; with learn_log_std=True use an "
             "integer offline_steps"
         )
-    if not _finite_number(model.gamma) or not 0.0 <= float(model.gamma) <= 1.0:
-        raise ValueError(f"gamma must be a number in [0, 1], got {model.gamma!r}")
-    if model.horizon is not None:
-        model.horizon = _positive_int("horizon", model.horizon)
+    if not _finite_number(gamma) or not 0.0 <= float(gamma) <= 1.0:
+        raise ValueError(f"gamma must be a number in [0, 1], got {gamma!r}")
+    if horizon is not None:
+        horizon = _positive_int("horizon", horizon)
+    return Hyperparameters(
+        estimator, optimizer, adaptive, n_min, batch_episodes, max_batch_episodes, cv_folds, max_trajectories,
+        max_components, offline, horizon,
+    )  # fmt: skip
 
 
-def check_sources(model: "MISGPOMDP", dataset: "TrajectoryDataset") -> None:
+def validate_hyperparameters(model: "MISGPOMDP") -> Hyperparameters:
+    """
+    Kept for callers of the former signature (``sb3_mistransfer.experiments.runner``): the learner's
+    :meth:`~sb3_mistransfer.mis_gpomdp.mis_gpomdp.MISGPOMDP.check_hyperparameters` (:func:`check_hyperparameters`
+    of its arguments; the learner is not changed).
+
+    :param model: a learner, possibly built with ``_init_setup_model=False``
+    :return: the normalised values
+    """
+    return model.check_hyperparameters()
+
+
+def check_sources(
+    estimator: str, cv_fit: str, observation_space: spaces.Space, action_space: spaces.Space, dataset: "TrajectoryDataset"
+) -> None:
     """
     Refuse source data the configured estimator cannot use, before anything is built.
 
-    :param model: the (validated) algorithm
+    :param estimator: the (canonical) estimator name
+    :param cv_fit: its control-variate fit
+    :param observation_space: the learner's observation space
+    :param action_space: the learner's action space
     :param dataset: the source dataset
     """
-    check_source_spaces(((c.env_id, c.task) for c in dataset.components), model.observation_space, model.action_space)
-    fewest = min_batch_episodes(model.estimator, model.cv_fit)
+    check_source_spaces(((c.env_id, c.task) for c in dataset.components), observation_space, action_space)
+    fewest = min_batch_episodes(estimator, cv_fit)
     if fewest > 1 and dataset.n_components:
         sizes = dataset.component_sizes
         small = [int(j) for j in np.flatnonzero(sizes < fewest)]
@@ -262,7 +325,7 @@ def check_sources(model: "MISGPOMDP", dataset: "TrajectoryDataset") -> None:
             meta = dataset.components[small[0]]
             raise ValueError(
                 f"source components {small} have a single trajectory (first: {meta.env_id} {meta.task}); "
-                f"cv_fit='crossfit' of estimator={model.estimator!r} needs at least 2 per component: collect more "
+                f"cv_fit='crossfit' of estimator={estimator!r} needs at least 2 per component: collect more "
                 "episodes per (task, policy) pair or use cv_fit='insample'"
             )
 

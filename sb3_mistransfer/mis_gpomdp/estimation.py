@@ -22,8 +22,6 @@ import numpy as np
 from sb3_mistransfer.buffer import TrajectoryBuffer
 from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.estimators import (
-    PER_DECISION_ESTIMATORS,
-    TRANSFER_ESTIMATORS,
     column_effective_sample_sizes,
     cv_gradient,
     defensive_batch_size,
@@ -37,7 +35,7 @@ from sb3_mistransfer.estimators import (
     trajectory_gradient,
     weights_from_log,
 )
-from sb3_mistransfer.estimators.control_variates import CVFit
+from sb3_mistransfer.estimators.control_variates import ControlVariateProjection, CVFit, control_variate_projection
 from sb3_mistransfer.estimators.gradients import BaselineMode
 from sb3_mistransfer.estimators.returns import (
     ReturnEstimate,
@@ -53,6 +51,7 @@ from sb3_mistransfer.estimators.surrogates import (
     scalar_baselines,
     trajectory_coefficients,
 )
+from sb3_mistransfer.estimators.table import EstimatorSpec, estimator_spec
 
 #: The dense form holds ``(n, T, d)`` cumulative scores: affordable for ``d`` up to this (400 MB at 400 000 steps).
 DENSE_SCORE_MAX_COORDINATES = 128
@@ -84,54 +83,155 @@ class EstimatorSettings:
         return family.n_gradient <= DENSE_SCORE_MAX_COORDINATES
 
     @property
+    def spec(self) -> EstimatorSpec:
+        """The estimator's row of the table (weights, per decision, transfer, control variates)."""
+        return estimator_spec(self.name)
+
+    @property
     def transfer(self) -> bool:
-        return self.name in TRANSFER_ESTIMATORS
+        return self.spec.transfer
 
     @property
     def per_decision(self) -> bool:
-        return self.name in PER_DECISION_ESTIMATORS
+        return self.spec.per_decision
 
 
-class EstimationData:
+class StoredData:
     """
-    What an estimator reads at one policy, each array computed on first use.
+    What the estimates on one buffer share whatever the policy: the estimator's rows, the discounted rewards, the
+    mixture control variates and their projection per fold (the mixture does not depend on the current policy, so
+    during a batch every inner step and every trust-bound candidate reuses them).
 
     :param settings: the estimator
-    :param buffer: the stored trajectories
-    :param weights: the output of :func:`importance_weights` at ``theta``
-    :param family: the current policy's density family
-    :param theta: its parameters
+    :param buffer: the stored trajectories (not changed while this object is used)
     """
 
-    def __init__(
-        self,
-        settings: EstimatorSettings,
-        buffer: TrajectoryBuffer,
-        weights: np.ndarray,
-        family: PolicyDensity,
-        theta: np.ndarray,
-    ) -> None:
-        self.settings, self.buffer, self.weights = settings, buffer, weights
-        self.family, self.theta = family, theta
+    def __init__(self, settings: EstimatorSettings, buffer: TrajectoryBuffer) -> None:
+        self.settings, self.buffer = settings, buffer
         self.rows = estimation_rows(settings, buffer)
-
-    @cached_property
-    def scores(self) -> np.ndarray:
-        """``(n, T, d)`` cumulative scores, frozen after each episode's end."""
-        return self.buffer.cumulative_scores(self.family, self.theta, self.rows)
+        self._projections: dict[CVFit, ControlVariateProjection] = {}
 
     @cached_property
     def discounted(self) -> np.ndarray:
         """``(n, T)`` discounted rewards (zero after the end)."""
         return self.buffer.discounted_rewards(self.rows)
 
-    @property
+    @cached_property
     def returns(self) -> np.ndarray:
         return self.discounted.sum(axis=1)
 
-    @property
+    @cached_property
     def mask(self) -> np.ndarray:
         return self.buffer.mask[self.rows]
+
+    @cached_property
+    def control_variates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Mixture control variates ``(n, T, K)``, group and component proportions, component of each row."""
+        psi, alpha_groups = self.buffer.control_variates()
+        return psi, alpha_groups, self.buffer.component, self.buffer.component_sizes / len(self.buffer)
+
+    def projection(self, fit: CVFit) -> ControlVariateProjection:
+        """
+        The mixture control variates projected out per fold of ``fit`` (each step for per-decision estimators, the
+        last one otherwise), computed once per buffer and fit.
+        """
+        if fit not in self._projections:
+            psi, alpha_groups, component, alpha = self.control_variates
+            columns = psi if self.settings.per_decision else psi[:, -1:]
+            self._projections[fit] = control_variate_projection(
+                columns, alpha_groups, component, alpha, fit, self.settings.cv_folds
+            )
+        return self._projections[fit]
+
+    def at(
+        self, family: PolicyDensity, theta: np.ndarray, weights: np.ndarray | None = None, ess: float | None = None
+    ) -> "Estimation":
+        """
+        :param family: the current policy's density family
+        :param theta: its parameters
+        :param weights: the weights at ``theta`` when known already (else computed on first use)
+        :param ess: their ESS when known already
+        :return: the estimation at ``theta``
+        """
+        return Estimation(self, family, theta, weights, ess)
+
+
+class Estimation:
+    """
+    One estimation at (buffer, theta): the weights, their ESS, the gradient and the return estimate, each computed
+    once, on first use. The control-variate estimators' gradient and return estimate share the projection of the
+    mixture control variates per fold (:meth:`StoredData.projection`).
+
+    :param data: what is shared on the buffer
+    :param family: the current policy's density family
+    :param theta: its parameters
+    :param weights: the output of :func:`importance_weights` at ``theta``, when known already
+    :param ess: the ESS of those weights, when known already
+    """
+
+    def __init__(
+        self,
+        data: StoredData,
+        family: PolicyDensity,
+        theta: np.ndarray,
+        weights: np.ndarray | None = None,
+        ess: float | None = None,
+    ) -> None:
+        self.data, self.settings, self.buffer = data, data.settings, data.buffer
+        self.family, self.theta, self.rows = family, theta, data.rows
+        # cached_property values given in advance
+        if weights is not None:
+            self.__dict__["weights"] = weights
+        if ess is not None:
+            self.__dict__["ess"] = ess
+
+    @cached_property
+    def weights(self) -> np.ndarray:
+        """``(n, T)`` per-decision weights of the estimator's rows (the last column is the trajectory weight)."""
+        return importance_weights(self.settings, self.buffer, self.family, self.theta)
+
+    @cached_property
+    def ess(self) -> float:
+        """The ESS of the weights (per-decision estimators: the minimum over t)."""
+        return weights_ess(self.settings, self.weights)
+
+    @cached_property
+    def gradient(self) -> np.ndarray:
+        """The estimator's gradient of the expected return (dense or surrogate form, see :meth:`EstimatorSettings.dense`)."""
+        estimator = ESTIMATOR_TABLE[self.settings.name]
+        if self.settings.dense(self.family):
+            return estimator.gradient(self)
+        return self.surrogate(estimator.coefficients(self))
+
+    @cached_property
+    def expected_return(self) -> ReturnEstimate:
+        """The estimator's estimate of the expected (discounted) return and its standard error."""
+        return ESTIMATOR_TABLE[self.settings.name].expected_return(self)
+
+    @cached_property
+    def scores(self) -> np.ndarray:
+        """``(n, T, d)`` cumulative scores, frozen after each episode's end."""
+        return self.buffer.cumulative_scores(self.family, self.theta, self.rows)
+
+    @property
+    def discounted(self) -> np.ndarray:
+        return self.data.discounted
+
+    @property
+    def returns(self) -> np.ndarray:
+        return self.data.returns
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.data.mask
+
+    @property
+    def control_variates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self.data.control_variates
+
+    @property
+    def projection(self) -> ControlVariateProjection:
+        return self.data.projection(self.settings.cv_fit)
 
     @property
     def on_policy_groups(self) -> tuple[np.ndarray, np.ndarray]:
@@ -144,114 +244,135 @@ class EstimationData:
         obs, actions = self.buffer.observations[self.rows][mask], self.buffer.actions[self.rows][mask]
         return self.family.surrogate_gradient(self.theta, obs, actions, coefficients[mask])
 
-    @cached_property
-    def control_variates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Mixture control variates ``(n, T, K)``, group and component proportions, component of each row."""
-        psi, alpha_groups = self.buffer.control_variates()
-        return psi, alpha_groups, self.buffer.component, self.buffer.component_sizes / len(self.buffer)
-
     def cv_options(self) -> tuple[CVFit, int]:
         return self.settings.cv_fit, self.settings.cv_folds
 
 
-def _cv_gradient(data: EstimationData) -> np.ndarray:
+def _cv_gradient(data: Estimation) -> np.ndarray:
     psi, alpha_groups, component, alpha = data.control_variates
     w = data.weights[:, -1]
-    return cv_gradient(w, data.scores[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options())
+    return cv_gradient(
+        w, data.scores[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options(), data.projection
+    )
 
 
-def _pdcv_gradient(data: EstimationData) -> np.ndarray:
+def _pdcv_gradient(data: Estimation) -> np.ndarray:
     psi, alpha_groups, component, alpha = data.control_variates
-    return pdcv_gradient(data.weights, data.scores, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options())
+    return pdcv_gradient(
+        data.weights, data.scores, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options(), data.projection
+    )
 
 
-def _cv_return(data: EstimationData) -> ReturnEstimate:
+def _cv_return(data: Estimation) -> ReturnEstimate:
     psi, alpha_groups, component, alpha = data.control_variates
-    return cv_return(data.weights[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options())
+    return cv_return(
+        data.weights[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options(), data.projection
+    )
 
 
-def _pdcv_return(data: EstimationData) -> ReturnEstimate:
+def _pdcv_return(data: Estimation) -> ReturnEstimate:
     psi, alpha_groups, component, alpha = data.control_variates
-    return pdcv_return(data.weights, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options())
+    return pdcv_return(data.weights, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options(), data.projection)
 
 
-def _transfer_fit(data: EstimationData) -> BaselineFit:
+def _transfer_fit(data: Estimation) -> BaselineFit:
     return "insample" if data.settings.cv_fit == "insample" else "crossfit"
 
 
-def _trajectory_coefficients(data: EstimationData) -> np.ndarray:
+def _trajectory_coefficients(data: Estimation) -> np.ndarray:
     w = data.weights[:, -1]
     return trajectory_coefficients(w, data.returns, data.mask, np.zeros_like(w), np.full(w.shape, 1.0 / w.shape[0]))
 
 
-def _per_decision_coefficients(data: EstimationData) -> np.ndarray:
+def _per_decision_coefficients(data: Estimation) -> np.ndarray:
     n = data.weights.shape[0]
     return per_decision_coefficients(
         data.weights, data.discounted, data.mask, np.zeros_like(data.weights), np.full(n, 1.0 / n)
     )
 
 
-def _reduced_trajectory(data: EstimationData, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
+def _reduced_trajectory(data: Estimation, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
     w = data.weights[:, -1]
     baselines, factors = scalar_baselines(data.returns[:, None], w[:, None], component, alpha, fit, data.settings.cv_folds)
     return trajectory_coefficients(w, data.returns, data.mask, baselines[:, 0], factors)
 
 
-def _reduced_per_decision(data: EstimationData, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
+def _reduced_per_decision(data: Estimation, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
     baselines, factors = scalar_baselines(data.discounted, data.weights, component, alpha, fit, data.settings.cv_folds)
     return per_decision_coefficients(data.weights, data.discounted, data.mask, baselines, factors)
 
 
-def _transfer_groups(data: EstimationData) -> tuple[np.ndarray, np.ndarray]:
+def _transfer_groups(data: Estimation) -> tuple[np.ndarray, np.ndarray]:
     return data.buffer.component, data.buffer.component_sizes / len(data.buffer)
 
 
 @dataclass(frozen=True)
 class Estimator:
     """
-    One row of the estimator table.
+    One row of the estimator table: the estimator's properties and its estimates.
 
+    :param spec: its properties (weights, per decision, transfer, control variates, smallest batch)
     :param gradient: the dense gradient estimate from the data at a policy
     :param coefficients: the ``(n, T)`` per-step coefficients of the surrogate form
     :param expected_return: the estimate of J at that policy and its standard error
     """
 
-    gradient: Callable[[EstimationData], np.ndarray]
-    coefficients: Callable[[EstimationData], np.ndarray]
-    expected_return: Callable[[EstimationData], ReturnEstimate]
+    spec: EstimatorSpec
+    gradient: Callable[[Estimation], np.ndarray]
+    coefficients: Callable[[Estimation], np.ndarray]
+    expected_return: Callable[[Estimation], ReturnEstimate]
+
+
+def _trajectory_row(name: str) -> Estimator:  # IS, MIS: they differ only in their weights (importance_weights)
+    return Estimator(
+        estimator_spec(name),
+        lambda d: trajectory_gradient(d.weights[:, -1], d.scores[:, -1], d.returns),
+        _trajectory_coefficients,
+        lambda d: trajectory_return(d.weights[:, -1], d.returns),
+    )
+
+
+def _per_decision_row(name: str) -> Estimator:  # PD-IS, PD-MIS
+    return Estimator(
+        estimator_spec(name),
+        lambda d: per_decision_gradient(d.weights, d.scores, d.discounted),
+        _per_decision_coefficients,
+        lambda d: per_decision_return(d.weights, d.discounted),
+    )
 
 
 # Cumulative scores stay frozen after an episode ends (zero reward there): GPOMDP's baseline term then keeps mean
 # zero, which a score masked to zero after the end would not (survival depends on earlier actions).
 ESTIMATOR_TABLE: dict[str, Estimator] = {
-    "IS": Estimator(
-        lambda d: trajectory_gradient(d.weights[:, -1], d.scores[:, -1], d.returns),
-        _trajectory_coefficients,
-        lambda d: trajectory_return(d.weights[:, -1], d.returns),
+    "IS": _trajectory_row("IS"),
+    "PD-IS": _per_decision_row("PD-IS"),
+    "MIS": _trajectory_row("MIS"),
+    "PD-MIS": _per_decision_row("PD-MIS"),
+    "CV": Estimator(
+        estimator_spec("CV"),
+        _cv_gradient,
+        lambda d: _reduced_trajectory(d, *_transfer_groups(d), _transfer_fit(d)),
+        _cv_return,
     ),
-    "PD-IS": Estimator(
-        lambda d: per_decision_gradient(d.weights, d.scores, d.discounted),
-        _per_decision_coefficients,
-        lambda d: per_decision_return(d.weights, d.discounted),
-    ),
-    "CV": Estimator(_cv_gradient, lambda d: _reduced_trajectory(d, *_transfer_groups(d), _transfer_fit(d)), _cv_return),
     "PDCV": Estimator(
-        _pdcv_gradient, lambda d: _reduced_per_decision(d, *_transfer_groups(d), _transfer_fit(d)), _pdcv_return
+        estimator_spec("PDCV"),
+        _pdcv_gradient,
+        lambda d: _reduced_per_decision(d, *_transfer_groups(d), _transfer_fit(d)),
+        _pdcv_return,
     ),
     "GPOMDP": Estimator(
+        estimator_spec("GPOMDP"),
         lambda d: gpomdp_gradient(d.scores, d.discounted, d.settings.baseline),
         lambda d: _reduced_per_decision(d, *d.on_policy_groups, d.settings.baseline),
         lambda d: on_policy_return(d.returns),
     ),
     "REINFORCE": Estimator(
+        estimator_spec("REINFORCE"),
         lambda d: reinforce_gradient(d.scores[:, -1], d.returns, d.settings.baseline),
         lambda d: _reduced_trajectory(d, *d.on_policy_groups, d.settings.baseline),
         lambda d: on_policy_return(d.returns),
     ),
 }
-# MIS and PD-MIS are IS and PD-IS with balance-heuristic weights (see importance_weights).
-ESTIMATOR_TABLE["MIS"] = ESTIMATOR_TABLE["IS"]
-ESTIMATOR_TABLE["PD-MIS"] = ESTIMATOR_TABLE["PD-IS"]
 
 
 def estimation_rows(settings: EstimatorSettings, buffer: TrajectoryBuffer) -> slice:
@@ -272,7 +393,7 @@ def importance_weights(
         estimators, ones for the on-policy estimators
     """
     rows = estimation_rows(settings, buffer)
-    if settings.name in ("IS", "PD-IS"):
+    if settings.spec.own_component:
         return weights_from_log(buffer.log_is_weights(family, theta))
     if settings.transfer:
         return weights_from_log(buffer.log_mis_weights(family, theta))
@@ -290,7 +411,7 @@ def log_importance_weights_many(
     """
     if not settings.transfer:
         raise ValueError(f"estimator {settings.name} uses no importance weights")
-    return buffer.log_weights_many(policy_log_probs, own_component=settings.name in ("IS", "PD-IS"))
+    return buffer.log_weights_many(policy_log_probs, own_component=settings.spec.own_component)
 
 
 def weights_ess_many(settings: EstimatorSettings, weights: np.ndarray) -> np.ndarray:
@@ -312,10 +433,7 @@ def estimate_gradient(
     :return: the estimator's gradient of the expected return at ``theta`` (dense or surrogate form, see
         :meth:`EstimatorSettings.dense`)
     """
-    estimator, data = ESTIMATOR_TABLE[settings.name], EstimationData(settings, buffer, weights, family, theta)
-    if settings.dense(family):
-        return estimator.gradient(data)
-    return data.surrogate(estimator.coefficients(data))
+    return StoredData(settings, buffer).at(family, theta, weights).gradient
 
 
 def estimate_return(
@@ -329,7 +447,7 @@ def estimate_return(
     :param weights: the output of :func:`importance_weights` at ``theta``
     :return: the estimator's estimate of the expected (discounted) return at ``theta`` and its standard error
     """
-    return ESTIMATOR_TABLE[settings.name].expected_return(EstimationData(settings, buffer, weights, family, theta))
+    return StoredData(settings, buffer).at(family, theta, weights).expected_return
 
 
 def weights_ess(settings: EstimatorSettings, weights: np.ndarray) -> float:

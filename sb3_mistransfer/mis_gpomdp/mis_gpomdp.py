@@ -26,26 +26,19 @@ from sb3_mistransfer.common.spaces import unsupported_spaces
 from sb3_mistransfer.common.transitions import TransitionModel, env_actions
 from sb3_mistransfer.common.user_warnings import warn_user
 from sb3_mistransfer.dataset import Component, TrajectoryDataset
-from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
-from sb3_mistransfer.mis_gpomdp.buffer_setup import build_learner_data, model_choice, source_datasets
+from sb3_mistransfer.mis_gpomdp.buffer_setup import DataSettings, build_learner_data, source_datasets
 from sb3_mistransfer.mis_gpomdp.config import (
+    Hyperparameters,
+    check_hyperparameters,
     check_learning_rate,
     check_sources,
     normalize_estimator,
     optimizer_class,
-    validate_hyperparameters,
 )
-from sb3_mistransfer.mis_gpomdp.estimation import (
-    EstimatorSettings,
-    adaptive_batch_size,
-    estimate_gradient,
-    estimate_return,
-    importance_weights,
-    weights_ess,
-)
-from sb3_mistransfer.mis_gpomdp.iteration_log import record_iteration
+from sb3_mistransfer.mis_gpomdp.estimation import Estimation, EstimatorSettings, StoredData, adaptive_batch_size
+from sb3_mistransfer.mis_gpomdp.iteration_log import IterationFacts, record_iteration
 from sb3_mistransfer.mis_gpomdp.log_schedule import LogInterval, LogSchedule
-from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, OfflineSettings, OfflineSteps, OfflineTrace, offline_settings
+from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, OfflineSettings, OfflineSteps, OfflineTrace
 from sb3_mistransfer.mis_gpomdp.policies import DensityPolicy, LinearPolicy, MlpPolicy
 from sb3_mistransfer.mis_gpomdp.resume import restore_streams, stream_states
 from sb3_mistransfer.mis_gpomdp.rollouts import EpisodeRecorder, episode_quotas
@@ -163,6 +156,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
     _saved_dataset_size: int = 0
     #: random streams saved in the zip that ``load`` has not put back yet (the sub-envs' wait for the next ``learn``)
     _pending_streams: dict[str, Any] | None
+    #: whether ``train()`` records its statistics (``learn()`` sets it from the log schedule)
+    _log_due: bool = True
 
     def __init__(
         self,
@@ -279,10 +274,33 @@ class MISGPOMDP(OnPolicyAlgorithm):
     @property
     def is_transfer(self) -> bool:
         """Whether the estimator reuses every stored trajectory (IS ... PDCV) rather than the last batch only."""
-        return self.estimator in TRANSFER_ESTIMATORS
+        return self.estimator_settings.spec.transfer
+
+    def check_hyperparameters(self) -> Hyperparameters:
+        """
+        :return: the hyper-parameters checked alone and in combination, normalised (``_setup_model`` stores them)
+        :raises ValueError: naming the parameters of a bad configuration
+        """
+        return check_hyperparameters(
+            estimator=self.estimator, optimizer=self.optimizer, policy_kwargs=self.policy_kwargs,
+            learning_rate=self.learning_rate, adaptive_batch=self.adaptive_batch, n_min=self.n_min,
+            ess_min=self.ess_min, batch_episodes=self.batch_episodes, max_batch_episodes=self.max_batch_episodes,
+            cv_fit=self.cv_fit, cv_folds=self.cv_folds, cv_groups=self.cv_groups, baseline=self.baseline,
+            dense_scores=self.dense_scores, max_trajectories=self.max_trajectories,
+            max_components=self.max_components, model_estimator=self.model_estimator,
+            model_estimator_kwargs=self.model_estimator_kwargs, source_models=self.source_models,
+            source_model_kwargs=self.source_model_kwargs, pseudo_likelihood_std=self.pseudo_likelihood_std,
+            offline_steps=self.offline_steps, offline_kwargs=self.offline_kwargs, gamma=self.gamma,
+            horizon=self.horizon,
+        )  # fmt: skip
 
     def _setup_model(self) -> None:
-        validate_hyperparameters(self)
+        checked = self.check_hyperparameters()
+        # the normalised values replace the given ones (saved so, and read by the estimators)
+        self.estimator, self.optimizer, self.adaptive_batch = checked.estimator, checked.optimizer, checked.adaptive_batch
+        self.n_min, self.batch_episodes, self.cv_folds = checked.n_min, checked.batch_episodes, checked.cv_folds
+        self.max_batch_episodes, self.horizon = checked.max_batch_episodes, checked.horizon
+        self.max_trajectories, self.max_components = checked.max_trajectories, checked.max_components
         self._setup_lr_schedule()
         # ``load`` puts the saved random streams here (see ``save``): the run continues them instead of restarting.
         saved_streams: dict[str, Any] | None = self.__dict__.pop("_saved_streams", None)
@@ -305,16 +323,16 @@ class MISGPOMDP(OnPolicyAlgorithm):
         self._budget_steps: int | None = None
         self.last_weights: np.ndarray | None = None
         self.offline_trace: OfflineTrace | None = None
-        self._offline: OfflineSettings = offline_settings(self.offline_steps, self.offline_kwargs)
+        self._offline: OfflineSettings = checked.offline
         self.trajectory_buffer: TrajectoryBuffer | None = None
         self.target_model_estimator: ModelEstimator | None = None
         self._estimated_source_models: dict[str, TransitionModel] = {}
         if self.env is not None:
             self._warn_if_saved_data_is_left_out()
-            self._build_buffer(source_datasets(self))
+            self._build_buffer(self._source_datasets())
         if saved_streams is not None:
             self._pending_streams = saved_streams
-            restore_streams(self)
+            self._restore_streams()
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """
@@ -360,11 +378,23 @@ class MISGPOMDP(OnPolicyAlgorithm):
         :param include: attributes to save that would be excluded (SB3)
         """
         self._saved_dataset_size = self.dataset_size()
-        self._saved_streams = stream_states(self)
+        self._saved_streams = stream_states(
+            self._pending_streams, self._action_rng, self.action_space, self.target_model_estimator, self.env,
+            self._mid_episode,
+        )  # fmt: skip
         try:
             super().save(path, exclude, include)
         finally:
             del self._saved_streams
+
+    def _restore_streams(self, reset_num_timesteps: bool | None = None) -> None:
+        """Continue the streams saved in the zip (see :func:`~sb3_mistransfer.mis_gpomdp.resume.restore_streams`)."""
+        if self._pending_streams is None:
+            return
+        self._action_rng, self._pending_streams = restore_streams(
+            self._pending_streams, self._action_rng, self.action_space, self.target_model_estimator, self.env,
+            self._seeds, self.seed, reset_num_timesteps,
+        )  # fmt: skip
 
     @staticmethod
     def _wrap_env(env: GymEnv | str, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
@@ -384,11 +414,28 @@ class MISGPOMDP(OnPolicyAlgorithm):
     @property
     def model_choice(self) -> ModelChoice:
         """The configured densities: target-model estimator and source models."""
-        return model_choice(self)
+        return ModelChoice(
+            self.is_transfer, self.model_estimator, self.model_estimator_kwargs, self.source_models,
+            self.source_model_kwargs, self.pseudo_likelihood_std,
+        )  # fmt: skip
+
+    def _data_settings(self) -> DataSettings:
+        """What the buffer and the models are built from (besides the env and the datasets)."""
+
+        def current_policy() -> tuple[Any, np.ndarray]:  # the learner's policy when a model estimator asks
+            return self.policy.density_family(), self.policy.get_params()
+
+        return DataSettings(
+            self.observation_space, self.action_space, self.policy.action_dim, self.horizon, float(self.gamma),
+            self._gamma_from_env, self.estimator, self.cv_fit, self.cv_groups,  # type: ignore[arg-type]
+            self.max_trajectories, self.max_components, self.model_choice, self.pseudo_likelihood_scale,
+            current_policy, self._seeds,
+        )  # fmt: skip
 
     def _build_buffer(self, datasets: list[TrajectoryDataset]) -> None:
         """(Re)build the buffer and the target-model estimator for the current env and add ``datasets``."""
-        data = build_learner_data(self, datasets)
+        assert self.env is not None
+        data = build_learner_data(self.env, self._data_settings(), datasets)
         # Commit only now: a refused dataset (load_dataset, set_env) leaves the model's data as it was.
         self.gamma = data.gamma
         self._target = data.target
@@ -412,13 +459,17 @@ class MISGPOMDP(OnPolicyAlgorithm):
         if self.trajectory_buffer is None:
             # Built without an env (e.g. ``load(path, sources=...)`` without env): the sources were not added yet.
             self._warn_if_saved_data_is_left_out()
-            self._build_buffer(source_datasets(self))
+            self._build_buffer(self._source_datasets())
             return
         target = describe_target(self.env, self.horizon)  # type: ignore[arg-type]
         if not self.is_transfer:
             self._build_buffer([])
         elif target.key != self.trajectory_buffer.target_key or self.trajectory_buffer.horizon != target.horizon:
             self._build_buffer([self.dataset()] if self.dataset_size() else [])
+
+    def _source_datasets(self) -> list[TrajectoryDataset]:
+        """The ``sources`` argument as the datasets the buffer starts with (:func:`source_datasets`)."""
+        return source_datasets(self.sources, self.estimator, self.cv_fit, self.observation_space, self.action_space)
 
     def _warn_if_saved_data_is_left_out(self) -> None:
         """
@@ -463,7 +514,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         """
         dataset = path if isinstance(path, TrajectoryDataset) else TrajectoryDataset.load(path)
         if self.is_transfer:
-            check_sources(self, dataset)
+            check_sources(self.estimator, self.cv_fit, self.observation_space, self.action_space, dataset)
         self._build_buffer([dataset])
 
     # -- the stored trajectories as SB3's replay buffer (CheckpointCallback, rl-zoo) ---------------------------
@@ -518,40 +569,36 @@ class MISGPOMDP(OnPolicyAlgorithm):
             raise ValueError("no trajectories stored yet: call learn() or give sources before estimating")
         return self.trajectory_buffer
 
-    def _weights(self) -> np.ndarray:
-        """Per-decision weights ``(n, T)`` of the estimator's data at the current policy."""
-        return importance_weights(
-            self.estimator_settings, self._require_data(), self.policy.density_family(), self.policy.get_params()
+    def estimation(self) -> Estimation:
+        """
+        :return: the estimation at the current policy on the stored data: its weights, ESS, gradient and return
+            estimate, each computed once on first use (the control-variate estimators' gradient and return share one
+            projection of the mixture control variates per fold)
+        """
+        return StoredData(self.estimator_settings, self._require_data()).at(
+            self.policy.density_family(), self.policy.get_params()
         )
 
-    def _weights_and_gradient(self) -> tuple[np.ndarray, np.ndarray]:
-        """The estimator's weights ``(n, T)`` and gradient at the current policy (the policy is read once)."""
-        settings, buffer = self.estimator_settings, self._require_data()
-        family, theta = self.policy.density_family(), self.policy.get_params()
-        weights = importance_weights(settings, buffer, family, theta)
-        return weights, estimate_gradient(settings, buffer, weights, family, theta)
+    def _weights(self) -> np.ndarray:
+        """Per-decision weights ``(n, T)`` of the estimator's data at the current policy."""
+        return self.estimation().weights
 
     def estimate_gradient(self) -> np.ndarray:
         """:return: the chosen estimator's gradient of the expected return at the current policy, on the stored data."""
-        return self._weights_and_gradient()[1]
+        return self.estimation().gradient
 
     def estimate_return(self) -> tuple[float, float]:
         """
         :return: the chosen estimator's estimate of the expected discounted return ``J`` at the current policy on the
             stored data, and its standard error (GPOMDP and REINFORCE: the mean return of the last batch)
         """
-        settings, buffer = self.estimator_settings, self._require_data()
-        family, theta = self.policy.density_family(), self.policy.get_params()
-        return estimate_return(settings, buffer, self._weights(), family, theta)
-
-    def _ess(self, weights: np.ndarray) -> float:
-        return weights_ess(self.estimator_settings, weights)
+        return self.estimation().expected_return
 
     def effective_sample_size(self) -> float:
         """:return: ESS of the estimator's weights on the stored data (minimum over t for per-decision estimators)."""
         if self.trajectory_buffer is None or len(self.trajectory_buffer) == 0:
             return 0.0
-        return weights_ess(self.estimator_settings, self._weights())
+        return self.estimation().ess
 
     def next_batch_size(self) -> int:
         """
@@ -685,19 +732,25 @@ class MISGPOMDP(OnPolicyAlgorithm):
         """
         The gradient-ascent steps of one batch with the chosen estimator on the stored data (one, or several with
         ``offline_steps``), then log the statistics of the first (at the parameters the batch was collected with).
+        Within ``learn()`` the statistics (the return estimate, the diagnostics) are computed only for the iterations
+        whose log table is written.
         """
         self.policy.set_training_mode(True)
         # A NaN or infinite step would turn theta into NaN/inf: refuse it before anything changes.
         check_learning_rate(self.lr_schedule(self._current_progress_remaining), self._current_progress_remaining)
         self._update_learning_rate(self.policy.optimizer)
         buffer = self._require_data()
-        collected_at = self.policy.get_params()
-        trace = InnerLoop(self, self._offline).run()
+        logged = self._log_due
+        inner = InnerLoop(buffer, self.estimator_settings, self.policy, self.ess_min, self._offline, record_returns=logged)
+        trace = inner.run()
         self.offline_trace = trace
         self.last_ess = trace.steps[0].ess
         self.last_weights = trace.first_weights
         self._n_updates += 1
-        record_iteration(self, buffer, trace, collected_at)
+        if logged:
+            diagnostics = None if self.target_model_estimator is None else self.target_model_estimator.diagnostics()
+            facts = IterationFacts(self.batch_size_episodes, self._n_updates, self.is_transfer, self._offline, diagnostics)
+            record_iteration(self.logger, trace, buffer, facts)
 
     def default_total_timesteps(self) -> int:
         """:return: the budget of ``learn()`` without arguments: 100 iterations of the minimum batch size."""
@@ -713,7 +766,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        restore_streams(self, reset_num_timesteps)  # after a load: before the env's next reset
+        self._restore_streams(reset_num_timesteps)  # after a load: before the env's next reset
         previous_obs = self._last_obs
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if self._last_obs is not previous_obs:  # the env was reset: every sub-env starts a fresh episode
@@ -737,7 +790,8 @@ class MISGPOMDP(OnPolicyAlgorithm):
         Unlike the inherited loop, ``train()`` runs before ``dump_logs()``, so each printed block holds that
         iteration's ESS, batch size and weight statistics. Iterations are small (a few episodes), so by default the
         logs are written 25 times per call (:class:`~sb3_mistransfer.mis_gpomdp.log_schedule.LogSchedule`), evenly
-        spaced in env steps, and after the last iteration; the statistics are recorded at every iteration either way.
+        spaced in env steps, and after the last iteration; the statistics of the other iterations (return estimate,
+        weight statistics, diagnostics) are not computed.
 
         :param total_timesteps: env steps; ``None`` runs :meth:`default_total_timesteps`
         :param callback: SB3 callback(s), called at every env step
@@ -766,11 +820,14 @@ class MISGPOMDP(OnPolicyAlgorithm):
                     break
                 iteration += 1
                 self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+                # the statistics of an iteration are computed only when its log table is written
+                self._log_due = schedule.due(iteration, self.num_timesteps)
                 self.train()
-                if schedule.due(iteration, self.num_timesteps):
+                if self._log_due:
                     self.dump_logs(iteration)
         finally:
             self._budget_steps = None
+            self._log_due = True
         callback.on_training_end()
         return self
 
@@ -787,6 +844,7 @@ class MISGPOMDP(OnPolicyAlgorithm):
             "_target",
             "_mid_episode",
             "_budget_steps",
+            "_log_due",
             "last_weights",
             "offline_trace",
             "_offline",

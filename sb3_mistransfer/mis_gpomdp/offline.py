@@ -35,18 +35,20 @@ import numpy as np
 import torch as th
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
-from sb3_mistransfer.estimators import CONTROL_VARIATE_ESTIMATORS
-from sb3_mistransfer.estimators.control_variates import drop_dependent_column
+from sb3_mistransfer.common.distributions import PolicyDensity
+from sb3_mistransfer.common.validation import positive_int
 from sb3_mistransfer.estimators.divergence import mixture_log_renyi2
 from sb3_mistransfer.mis_gpomdp.estimation import (
-    estimate_gradient,
-    importance_weights,
+    Estimation,
+    EstimatorSettings,
+    StoredData,
     log_importance_weights_many,
+    weights_ess,
 )
 
 if TYPE_CHECKING:
     from sb3_mistransfer.buffer import TrajectoryBuffer
-    from sb3_mistransfer.mis_gpomdp.mis_gpomdp import MISGPOMDP
+    from sb3_mistransfer.mis_gpomdp.policies import DensityPolicy
 
 OfflineSteps = int | Literal["auto"]
 #: steps per batch at most with ``offline_steps="auto"``
@@ -94,15 +96,14 @@ def offline_settings(steps: Any, kwargs: dict[str, Any] | None) -> OfflineSettin
         raise ValueError(f"unknown offline_kwargs {sorted(unknown)}; expected a subset of {list(_OFFLINE_KEYS)}")
     if options and not automatic:
         raise ValueError("offline_kwargs configure offline_steps='auto' (an integer offline_steps takes none)")
-    max_steps = options.get("max_steps", AUTO_MAX_STEPS if automatic else int(steps))
-    evaluations = options.get("max_evaluations", DEFAULT_MAX_EVALUATIONS)
-    for name, value in (("max_steps", max_steps), ("max_evaluations", evaluations)):
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-            raise ValueError(f"offline_kwargs['{name}'] must be a positive integer, got {value!r}")
+    default_steps = AUTO_MAX_STEPS if automatic else int(steps)
+    max_steps = positive_int("offline_kwargs['max_steps']", options.get("max_steps", default_steps))
+    evaluations = positive_int("offline_kwargs['max_evaluations']", options.get("max_evaluations", DEFAULT_MAX_EVALUATIONS))
     penalty = options.get("penalty", DEFAULT_PENALTY)
     if isinstance(penalty, bool) or not isinstance(penalty, int | float) or not np.isfinite(penalty) or penalty < 0:
         raise ValueError(f"offline_kwargs['penalty'] must be a finite number >= 0, got {penalty!r}")
-    return OfflineSettings("auto" if automatic else int(steps), int(max_steps), float(penalty), int(evaluations))
+    assert max_steps is not None and evaluations is not None
+    return OfflineSettings("auto" if automatic else int(steps), max_steps, float(penalty), evaluations)
 
 
 @dataclass
@@ -118,6 +119,8 @@ class OfflineStep:
     :param bound: the trust bound at ``theta`` (``"auto"``)
     :param candidate: the parameters the step led to (kept when ``accepted``); for a rejected ``"auto"`` step, the
         optimizer's proposal
+    :param expected_return: the estimator's return estimate at ``theta`` and its standard error (None when the
+        inner loop was asked not to compute it: nobody logs it)
     """
 
     theta: np.ndarray
@@ -127,6 +130,7 @@ class OfflineStep:
     step_scale: float = 1.0
     bound: float = float("nan")
     candidate: np.ndarray | None = None
+    expected_return: tuple[float, float] | None = None
 
 
 @dataclass
@@ -138,11 +142,15 @@ class OfflineTrace:
     :param stop: why it ended: ``"cap"`` (``max_steps`` taken), ``"ess"`` (the ESS floor) or ``"bound"`` (no
         candidate improved the trust bound)
     :param first_weights: the weights at the parameters the batch was collected with (the usual statistics)
+    :param final_theta: the parameters the policy ends at (the last accepted candidate)
+    :param final_log_std: the policy's log-std after the steps (None unless it is learned)
     """
 
     steps: list[OfflineStep] = field(default_factory=list)
     stop: str = "cap"
     first_weights: np.ndarray | None = None
+    final_theta: np.ndarray | None = None
+    final_log_std: np.ndarray | None = None
 
     @property
     def n_accepted(self) -> int:
@@ -156,32 +164,33 @@ class TrustBound:
 
     ``J_hat`` is the importance-weighted return estimate of the estimator's weights (per-decision or not); for CV
     and PDCV with its control variates, the mixture components and ``w - 1`` (whose mean is exactly 1 under the
-    mixture), fitted in sample: the mixture columns are fixed during a batch, so every candidate's regression is a
-    projection on their span computed once (Frisch-Waugh-Lovell), and the in-sample fit's small bias does not
-    matter for comparing candidates on the same data. ``sd(R)`` is the standard deviation of the stored discounted
-    returns.
+    mixture), fitted in sample: the mixture columns are fixed during a batch, so every candidate's regression uses
+    the in-sample projection on their span of :meth:`StoredData.projection` (the one the in-sample gradient and
+    return estimate use), and the in-sample fit's small bias does not matter for comparing candidates on the same
+    data. ``sd(R)`` is the standard deviation of the discounted returns of the last batch.
     ``sd(R) * sqrt(d_2 / N)`` is the standard error an importance-sampling estimate from ``N`` trajectories with
     second moment ``d_2`` of its weights would have, so ``penalty = 1`` subtracts one predicted standard error.
 
-    :param model: the learner (its buffer, estimator and policy)
+    :param data: the estimator's shared data on the buffer (a transfer estimator: every stored trajectory)
+    :param family: the current policy's density family (its parameters vary, its kind and std do not)
+    :param theta: the current parameters (the first candidate)
     :param penalty: the penalty coefficient
     """
 
-    def __init__(self, model: "MISGPOMDP", penalty: float) -> None:
-        buffer = model._require_data()
-        self.model = model
-        self.buffer = buffer
+    def __init__(self, data: StoredData, family: PolicyDensity, theta: np.ndarray, penalty: float) -> None:
+        buffer = data.buffer
+        self.data, self.buffer, self.family = data, buffer, family
+        self.settings = data.settings
         self.penalty = penalty
         self.n = len(buffer)
-        self.discounted = buffer.discounted_rewards()
+        self.discounted = data.discounted
         # the spread of the returns of the policy the data were just collected with: the scale of what the estimate
         # weights near it (the spread of every stored return counts the worst source policies)
         latest = buffer.rows_of(buffer.last_target_component())
         self.return_spread = float(np.std(self.discounted[latest].sum(axis=1)))
         # Each stored step under its own behaviour policy (a Gaussian's mean and log-std, a categorical's
         # log-probabilities), computed once per batch.
-        family = model.policy.density_family()
-        width = family.distributions(model.policy.get_params(), buffer.observations[:1, :1]).shape[-1]
+        width = family.distributions(theta, buffer.observations[:1, :1]).shape[-1]
         self.behaviour_distributions = np.zeros((self.n, buffer.horizon, 1, width))
         for comp in buffer.components:
             rows = comp.rows
@@ -189,20 +198,7 @@ class TrustBound:
         self.mask = buffer.mask
         self.component = buffer.component
         self.alpha = buffer.component_sizes / self.n
-        self.settings = model.estimator_settings
-        self.basis = self._control_variate_basis() if self.settings.name in CONTROL_VARIATE_ESTIMATORS else None
-
-    def _control_variate_basis(self) -> np.ndarray:
-        """``(T', N, K)`` orthonormal bases of the mixture control variates' span at each regressed time step."""
-        psi, alpha_groups = self.buffer.control_variates()
-        psi = drop_dependent_column(psi if self.settings.per_decision else psi[:, -1:], alpha_groups)
-        columns = psi.transpose(1, 0, 2)  # (T', N, K)
-        if columns.shape[2] == 0:
-            return columns
-        left, singular, _ = np.linalg.svd(columns, full_matrices=False)
-        # directions carrying no usable regressor (rank deficiency) are dropped, as the estimators' solver does
-        keep = singular > 1e-10 * np.maximum(singular[:, :1], np.finfo(float).tiny)
-        return np.ascontiguousarray(left * keep[:, None, :])
+        self.projection = data.projection("insample") if self.settings.spec.control_variates else None
 
     def _estimates(self, weights: np.ndarray) -> np.ndarray:
         """``(m,)`` return estimates of ``(N, T, m)`` candidate weights (with control variates for CV and PDCV)"""
@@ -211,28 +207,19 @@ class TrustBound:
         else:
             targets = (weights[:, -1] * self.discounted.sum(axis=1)[:, None])[:, None, :]
             weights_t = weights[:, -1:]
-        if self.basis is None:
+        if self.projection is None:
             return targets.sum(axis=1).mean(axis=0)
-        excess = weights_t - 1.0
-        basis, basis_t = self.basis, self.basis.transpose(0, 2, 1)
-
-        def residualize(values: np.ndarray) -> np.ndarray:  # (N, T', m) minus the projection on the mixture span
-            by_time = np.ascontiguousarray(values.transpose(1, 0, 2))  # (T', N, m)
-            return (by_time - basis @ (basis_t @ by_time)).transpose(1, 0, 2)
-
-        y, z = residualize(targets), residualize(excess)
-        scale = np.sum(z * z, axis=0)
-        # w - 1 inside the mixture span (a candidate equal to a behaviour of the target task) adds no regressor
-        usable = scale > 1e-20 * np.sum(excess * excess, axis=0)
-        beta = np.divide(np.sum(z * y, axis=0), scale, out=np.zeros_like(scale), where=usable)
-        return (y - beta[None] * z).sum(axis=1).mean(axis=0)
+        # problems (t, candidate): y = w_t gamma^t r_t on [psi_t, w_t - 1]; (T', m, N)
+        by_time = np.ascontiguousarray(targets.transpose(1, 2, 0))
+        excess = np.ascontiguousarray(weights_t.transpose(1, 2, 0)) - 1.0
+        return self.projection.residual_means(by_time, excess).sum(axis=0)
 
     def log_divergences(self, distributions: np.ndarray) -> np.ndarray:
         """
         :param distributions: ``(N, T, m, k)`` the candidates' action distributions on the stored states
         :return: ``(m,)`` ``log d_2`` bounds from each candidate to the behaviour mixture
         """
-        per_step = self.model.policy.density_family().log_renyi2(distributions, self.behaviour_distributions)
+        per_step = self.family.log_renyi2(distributions, self.behaviour_distributions)
         per_trajectory = np.sum(np.where(self.mask[:, :, None], per_step, 0.0), axis=1)  # (N, m)
         return np.asarray(mixture_log_renyi2(per_trajectory, self.component, self.alpha))
 
@@ -241,10 +228,9 @@ class TrustBound:
         :param thetas: ``(m, d)`` parameter vectors of the current policy family
         :return: the bound at each (``-inf`` where the weights overflow) and the ``(n, T, m)`` weights
         """
-        family = self.model.policy.density_family()
         # (N, T, m, k), shared by the densities and the divergences
-        distributions = family.distributions_many(thetas, self.buffer.observations)
-        log_probs = family.log_prob_of(distributions, self.buffer.actions)
+        distributions = self.family.distributions_many(thetas, self.buffer.observations)
+        log_probs = self.family.log_prob_of(distributions, self.buffer.actions)
         log_weights = log_importance_weights_many(self.settings, self.buffer, log_probs)
         valid = np.all(log_weights <= 700.0, axis=(0, 1)) & ~np.any(np.isnan(log_weights), axis=(0, 1))
         weights = np.exp(np.where(valid, log_weights, -np.inf))
@@ -261,18 +247,32 @@ class TrustBound:
 
 class InnerLoop:
     """
-    The offline steps of one batch (see the module docstring).
+    The offline steps of one batch (see the module docstring): one :class:`Estimation` per step, on the data of
+    the buffer shared by every step (:class:`StoredData`).
 
-    :param model: the learner, after the batch was stored
-    :param settings: the offline-step settings
+    :param buffer: the stored trajectories, after the batch was stored
+    :param settings: the estimator
+    :param policy: the policy (its parameters and optimizer are stepped)
+    :param ess_min: the ESS floor of the steps after the first
+    :param offline: the offline-step settings
+    :param record_returns: also estimate the return at every step (for the logger)
     """
 
-    def __init__(self, model: "MISGPOMDP", settings: OfflineSettings) -> None:
-        self.model = model
-        self.settings = settings
-        self.policy = model.policy
-        self.optimizer = model.policy.optimizer
-        self.buffer: TrajectoryBuffer = model._require_data()
+    def __init__(
+        self,
+        buffer: "TrajectoryBuffer",
+        settings: EstimatorSettings,
+        policy: "DensityPolicy",
+        ess_min: float,
+        offline: OfflineSettings,
+        record_returns: bool = True,
+    ) -> None:
+        if len(buffer) == 0:
+            raise ValueError("no trajectories stored yet: call learn() or give sources before estimating")
+        self.buffer, self.settings, self.policy = buffer, settings, policy
+        self.ess_min, self.offline, self.record_returns = ess_min, offline, record_returns
+        self.optimizer = policy.optimizer
+        self.data = StoredData(settings, buffer)
 
     # -- the policy's parameters as one vector ------------------------------------------------------------------
 
@@ -283,22 +283,16 @@ class InnerLoop:
         with th.no_grad():
             vector_to_parameters(vector, self.policy.parameters())
 
-    def weights(self) -> np.ndarray:
-        """:return: the estimator's weights at the current parameters"""
-        model = self.model
-        return importance_weights(
-            model.estimator_settings, self.buffer, self.policy.density_family(), self.policy.get_params()
-        )
+    def estimation(self, weights: np.ndarray | None = None, ess: float | None = None) -> Estimation:
+        """:return: the estimation at the current parameters (with their weights and ESS when known already)"""
+        return self.data.at(self.policy.density_family(), self.policy.get_params(), weights, ess)
 
-    def gradient(self, weights: np.ndarray) -> np.ndarray:
-        """:return: the estimator's gradient at the current parameters (checked finite)"""
-        model = self.model
-        gradient = estimate_gradient(
-            model.estimator_settings, self.buffer, weights, self.policy.density_family(), self.policy.get_params()
-        )
+    def _step(self, estimation: Estimation, bound: float) -> OfflineStep:
+        gradient = estimation.gradient
         if not np.all(np.isfinite(gradient)):
-            raise ValueError(f"the {model.estimator} gradient is not finite ({gradient}); check the data and the step size")
-        return gradient
+            raise ValueError(f"the {self.settings.name} gradient is not finite ({gradient}); check the data and the step size")
+        expected = estimation.expected_return if self.record_returns else None
+        return OfflineStep(estimation.theta, gradient, estimation.ess, True, bound=bound, expected_return=expected)
 
     def _propose(self, gradient: np.ndarray) -> None:
         self.optimizer.zero_grad()
@@ -307,18 +301,23 @@ class InnerLoop:
 
     def run(self) -> OfflineTrace:
         """Take the batch's steps; the policy ends at the last accepted parameters."""
-        settings, model = self.settings, self.model
         trace = OfflineTrace()
-        weights = self.weights()
-        trace.first_weights = weights
-        bound = TrustBound(model, settings.penalty) if settings.automatic else None
-        value = float(bound.evaluate(self.policy.get_params()[None])[0][0]) if bound is not None else float("nan")
-        for k in range(settings.max_steps):
-            ess = model._ess(weights)
-            if bound is None and k > 0 and ess < model.ess_min:
-                trace.stop = "ess"  # only after the usual first step: every later candidate was checked
-                return trace
-            step = OfflineStep(self.policy.get_params(), self.gradient(weights), ess, accepted=True, bound=value)
+        trace.stop = self._steps(trace)
+        trace.final_theta = self.policy.get_params()
+        trace.final_log_std = self.policy.get_log_std() if self.policy.learn_log_std else None
+        return trace
+
+    def _steps(self, trace: OfflineTrace) -> str:
+        """Take the steps into ``trace``; :return: why they ended"""
+        offline = self.offline
+        estimation = self.estimation()
+        trace.first_weights = estimation.weights
+        bound = TrustBound(self.data, estimation.family, estimation.theta, offline.penalty) if offline.automatic else None
+        value = float(bound.evaluate(estimation.theta[None])[0][0]) if bound is not None else float("nan")
+        for k in range(offline.max_steps):
+            if bound is None and k > 0 and estimation.ess < self.ess_min:
+                return "ess"  # only after the usual first step: every later candidate was checked
+            step = self._step(estimation, value)
             trace.steps.append(step)
             start, state = self._vector(), copy.deepcopy(self.optimizer.state_dict())
             self._propose(step.gradient)
@@ -326,32 +325,32 @@ class InnerLoop:
             if bound is not None:
                 # the first step of a batch is the usual one, searched on the bound only (as for an integer
                 # offline_steps, the ESS floor applies from the second step on)
-                floor = model.ess_min if k > 0 else 0.0
+                floor = self.ess_min if k > 0 else 0.0
                 searched = self._line_search(bound, start, self._vector() - start, value, floor)
                 if searched is not None:
-                    step.step_scale, value, weights = searched
+                    step.step_scale, value, weights, ess = searched
                     step.candidate = self.policy.get_params()
+                    estimation = self.estimation(weights, ess)
                     continue
-                trace.stop = "bound"
+                stop = "bound"
             elif k == 0:  # the usual step
-                if settings.max_steps > 1:
-                    weights = self.weights()
+                if offline.max_steps > 1:
+                    estimation = self.estimation()
                 continue
             else:
-                weights = self.weights()
-                if model._ess(weights) >= model.ess_min:
+                estimation = self.estimation()
+                if estimation.ess >= self.ess_min:
                     continue
-                trace.stop = "ess"
+                stop = "ess"
             step.accepted = False
             self._set_vector(start)
             self.optimizer.load_state_dict(state)
-            return trace
-        trace.stop = "cap"
-        return trace
+            return stop
+        return "cap"
 
     def _line_search(
         self, bound: TrustBound, start: th.Tensor, direction: th.Tensor, base: float, floor: float
-    ) -> tuple[float, float, np.ndarray] | None:
+    ) -> tuple[float, float, np.ndarray, float] | None:
         """
         The best of ``start + eta * direction`` on the trust bound, ``eta`` on the grid ``4^-m .. 4^m`` around the
         optimizer's proposal (``2 m + 1 = max_evaluations`` candidates, evaluated at once), then on ``-4^-m ..
@@ -360,9 +359,9 @@ class InnerLoop:
         Candidates below the ESS ``floor`` (or whose weights overflow) do not count, nor improvements smaller than
         :attr:`TrustBound.tolerance`. Leaves the policy at the best candidate when it beats ``base``.
 
-        :return: ``(eta, bound, weights)`` of the best candidate, or None when none beats ``base``
+        :return: ``(eta, bound, weights, ess)`` of the best candidate, or None when none beats ``base``
         """
-        half = (self.settings.max_evaluations - 1) // 2
+        half = (self.offline.max_evaluations - 1) // 2
         grid = 4.0 ** np.arange(-half, half + 1)
         for etas in (grid, -grid):
             candidates = start.numpy()[None, :] + etas[:, None] * direction.numpy()[None, :]
@@ -371,9 +370,11 @@ class InnerLoop:
             for best in np.argsort(-values):
                 if not values[best] > base + bound.tolerance:
                     break
-                if self.model._ess(weights[:, :, best]) >= floor:
+                chosen = np.ascontiguousarray(weights[:, :, best])
+                ess = weights_ess(self.settings, chosen)
+                if ess >= floor:
                     self._set_vector(start + float(etas[best]) * direction)
-                    return float(etas[best]), float(values[best]), np.ascontiguousarray(weights[:, :, best])
+                    return float(etas[best]), float(values[best]), chosen, ess
         self._set_vector(start)
         return None
 

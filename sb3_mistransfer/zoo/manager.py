@@ -46,7 +46,8 @@ from stable_baselines3.common.callbacks import CheckpointCallback, ProgressBarCa
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer.dataset import TrajectoryDataset
-from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS, TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators import NO_TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators.table import estimator_spec
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.mis_gpomdp import normalize_estimator
 from sb3_mistransfer.zoo.saved_data import DATASET_FILE, saved_trajectories_path
@@ -181,7 +182,7 @@ class MisTransferExperimentManager(ExperimentManager):
         raw_sources = hyperparams.pop("sources", None)
         estimator = normalize_estimator(hyperparams.get("estimator", DEFAULT_ESTIMATORS[self.algo]))
         if self.algo == "gpomdp":
-            if estimator not in NO_TRANSFER_ESTIMATORS:
+            if estimator_spec(estimator).transfer:
                 raise ValueError(
                     f"estimator: --algo gpomdp runs {' or '.join(NO_TRANSFER_ESTIMATORS)} (no transfer), got "
                     f"{hyperparams['estimator']!r}; use --algo mis_gpomdp for transfer estimators"
@@ -193,7 +194,7 @@ class MisTransferExperimentManager(ExperimentManager):
                 )
         hyperparams["estimator"] = estimator
         env_id = self.env_name.gym_id
-        resume = self._saved_trajectories() if estimator in TRANSFER_ESTIMATORS else None
+        resume = self._saved_trajectories() if estimator_spec(estimator).transfer else None
         if resume is not None:
             parse_sources(raw_sources, env_id, run_seed=self.seed, policy_kwargs=policy_kwargs)  # still validated
             print(f"Resuming with the {resume.n_trajectories} trajectories saved next to {self.trained_agent} as sources")
@@ -245,7 +246,7 @@ class MisTransferExperimentManager(ExperimentManager):
         if (
             self._mistransfer
             and isinstance(model, MISGPOMDP)
-            and model.estimator in TRANSFER_ESTIMATORS
+            and estimator_spec(model.estimator).transfer
             and model.dataset_size() > 0
         ):
             path = os.path.join(self.save_path, DATASET_FILE)

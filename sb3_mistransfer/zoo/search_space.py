@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from sb3_mistransfer.estimators import TRANSFER_ESTIMATORS
+from sb3_mistransfer.estimators.table import estimator_spec
 from sb3_mistransfer.mis_gpomdp import MISGPOMDP
 from sb3_mistransfer.mis_gpomdp.config import default_adaptive_batch, min_batch_episodes, normalize_estimator
 
@@ -55,7 +55,7 @@ class RunConfig:
     @property
     def transfer(self) -> bool:
         """Whether the estimator reuses stored trajectories."""
-        return self.estimator in TRANSFER_ESTIMATORS
+        return estimator_spec(self.estimator).transfer
 
     @classmethod
     def from_hyperparameters(cls, algo: str, hyperparams: Mapping[str, Any]) -> "RunConfig":

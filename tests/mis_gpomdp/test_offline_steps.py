@@ -18,6 +18,7 @@ from stable_baselines3.common.logger import configure
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from mis_gpomdp.trace_checks import assert_trace_replays
 from sb3_mistransfer import MISGPOMDP, TrajectoryDataset, collect_dataset
+from sb3_mistransfer.mis_gpomdp.estimation import StoredData
 from sb3_mistransfer.mis_gpomdp.offline import InnerLoop, TrustBound, offline_settings
 
 LQG = "mistransfer/LQG1D-v0"
@@ -32,6 +33,12 @@ def sources() -> TrajectoryDataset:
     return collect_dataset(
         LQG, [{"A": 0.9, "B": 1.1}, {"A": 1.1, "B": 0.9}], [[-0.2], [-0.4], [-0.6]], episodes_per_pair=10, seed=0
     )
+
+
+def trust_bound(model: MISGPOMDP, penalty: float) -> TrustBound:
+    """The trust bound of the learner's data at its current parameters."""
+    data = StoredData(model.estimator_settings, model.trajectory_buffer)
+    return TrustBound(data, model.policy.density_family(), model.get_policy_params(), penalty)
 
 
 class Traces(BaseCallback):
@@ -151,7 +158,7 @@ def _bound_by_hand(model: MISGPOMDP, theta: np.ndarray, penalty: float) -> float
 def test_the_trust_bound_is_the_documented_formula(sources: TrajectoryDataset) -> None:
     model = MISGPOMDP(LQG, sources=sources, **SETTINGS)
     model.learn(3 * 5 * 20)
-    bound = TrustBound(model, penalty=0.7)
+    bound = trust_bound(model, penalty=0.7)
     for theta in (-0.1, -0.25, -0.45):
         by_hand = _bound_by_hand(model, np.array([theta]), 0.7)
         values, weights = bound.evaluate(np.array([[theta]]))
@@ -165,7 +172,7 @@ def test_the_trust_bound_is_the_documented_formula(sources: TrajectoryDataset) -
 def test_the_bound_of_a_plain_estimator_uses_the_plain_return_estimate(sources: TrajectoryDataset) -> None:
     model = MISGPOMDP(LQG, sources=sources, **{**SETTINGS, "estimator": "PD-MIS"})
     model.learn(3 * 5 * 20)
-    values, weights = TrustBound(model, penalty=0.0).evaluate(np.array([[-0.3]]))
+    values, weights = trust_bound(model, penalty=0.0).evaluate(np.array([[-0.3]]))
     discounted = model.trajectory_buffer.discounted_rewards()
     assert values[0] == pytest.approx(np.mean(np.sum(weights[:, :, 0] * discounted, axis=1)), rel=1e-12)
 
@@ -193,7 +200,8 @@ def test_the_inner_loop_reads_only_the_data_collected_so_far(sources: Trajectory
     for k in (0, 2):
         fresh = MISGPOMDP(LQG, sources=traces.datasets[k], **settings)
         fresh.set_policy_params(traces.thetas[k])
-        replay = InnerLoop(fresh, offline_settings("auto", {"penalty": 0.5})).run()
+        offline = offline_settings("auto", {"penalty": 0.5})
+        replay = InnerLoop(fresh.trajectory_buffer, fresh.estimator_settings, fresh.policy, fresh.ess_min, offline).run()
         original = traces.traces[k]
         assert replay.stop == original.stop and len(replay.steps) == len(original.steps)
         for mine, theirs in zip(replay.steps, original.steps, strict=True):

@@ -240,6 +240,19 @@ class TrajectoryBuffer(TrajectoryStorage):
         """
         self._require_mixture().set_target_model(model)
 
+    # -- export -------------------------------------------------------------------------------------------------
+
+    def to_dataset(self, components: list[int] | None = None) -> TrajectoryDataset:
+        """
+        Trajectories with their recorded (not re-scored) rewards and component metadata.
+
+        :param components: component indices to export (default all)
+        """
+        if self.n == 0:
+            raise ValueError("the buffer holds no trajectories")
+        dataset = TrajectoryDataset.from_batch(self.episodes, self.component, [c.meta for c in self.components])
+        return dataset if components is None else dataset.select_components(components)
+
     # -- queries at the current policy --------------------------------------------------------------------------
 
     def log_mixture(self) -> np.ndarray:

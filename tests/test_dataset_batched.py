@@ -13,7 +13,7 @@ from scipy import stats
 import envs  # noqa: F401  (registers the ids)
 from envs.vec_env import copy_seeds
 from sb3_mistransfer import collect_dataset
-from sb3_mistransfer import dataset as dataset_module
+from sb3_mistransfer import collection as collection_module
 from sb3_mistransfer.common.distributions import PAPER_LOG_STD
 
 LQG = "mistransfer/LQG1D-v0"
@@ -55,7 +55,7 @@ def test_batched_collection_has_the_distribution_of_the_per_episode_loop(name: s
     """
     env_id, tasks, params, policy_kwargs = CASES[name]
     batched = collect_dataset(env_id, tasks, params, 150, seed=0, policy_kwargs=policy_kwargs)
-    monkeypatch.setattr(dataset_module, "batching_problem", lambda env: "the per-episode loop is forced")
+    monkeypatch.setattr(collection_module, "batching_problem", lambda env: "the per-episode loop is forced")
     sequential = collect_dataset(env_id, tasks, params, 150, seed=1, policy_kwargs=policy_kwargs)
     assert [c.to_json() for c in batched.components] == [c.to_json() for c in sequential.components]
     p_values = []
@@ -104,7 +104,7 @@ def test_seeding_is_as_documented() -> None:
 
 def test_sequential_fallback_seeding_and_other_envs(monkeypatch: pytest.MonkeyPatch) -> None:
     params, episodes, seed = [[-0.2], [-0.5]], 2, 7
-    monkeypatch.setattr(dataset_module, "batching_problem", lambda env: "forced")
+    monkeypatch.setattr(collection_module, "batching_problem", lambda env: "forced")
     data = collect_dataset(LQG, [{}], params, episodes, seed=seed)
     env_stream, _ = np.random.SeedSequence(seed).spawn(1)[0].spawn(2)
     for p, child in enumerate(env_stream.spawn(len(params))):

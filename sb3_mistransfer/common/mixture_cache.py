@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from sb3_mistransfer.common.components import Component
 from sb3_mistransfer.common.distributions import PolicyDensity
 from sb3_mistransfer.common.eviction import Eviction, compact_rows
 from sb3_mistransfer.common.log_space import (
@@ -42,7 +43,6 @@ from sb3_mistransfer.common.log_space import (
 )
 from sb3_mistransfer.common.trajectory_storage import PreparedComponent, StoredComponent, TrajectoryStorage
 from sb3_mistransfer.common.transitions import TransitionModel
-from sb3_mistransfer.dataset import Component
 from sb3_mistransfer.estimators import mixture_control_variates
 
 CVGroups = Literal["task", "component", "none"]

@@ -17,11 +17,11 @@ from typing import Any, Literal
 import numpy as np
 
 from sb3_mistransfer.common.behaviour_check import BehaviourPolicyMismatchWarning
+from sb3_mistransfer.common.components import Component
 from sb3_mistransfer.common.distributions import PolicyDensity, density_family
 from sb3_mistransfer.common.episodes import EPISODE_ARRAYS, EpisodeBatch
 from sb3_mistransfer.common.eviction import Eviction, compact_rows, components_to_evict
 from sb3_mistransfer.common.user_warnings import warn_user
-from sb3_mistransfer.dataset import Component, TrajectoryDataset
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 #: what :meth:`TrajectoryStorage.prepare` does when a component's actions do not fit its recorded behaviour policy
@@ -94,7 +94,7 @@ class TrajectoryStorage:
     :param obs_dim: flat observation dimension
     :param action_dim: flat action dimension
     :param gamma: discount factor
-    :param target_key: task key (:func:`sb3_mistransfer.dataset.task_key`) of the target task
+    :param target_key: task key (:func:`sb3_mistransfer.common.components.task_key`) of the target task
     :param target_reward_fn: the target's ``reward_fn(s, a, s')`` (None keeps recorded rewards, i.e. assumes every
         task shares the reward function)
     :param initial_capacity: preallocated trajectories
@@ -428,17 +428,6 @@ class TrajectoryStorage:
         return Eviction(removed, keep)
 
     # -- export -------------------------------------------------------------------------------------------------
-
-    def to_dataset(self, components: list[int] | None = None) -> TrajectoryDataset:
-        """
-        Trajectories with their recorded (not re-scored) rewards and component metadata.
-
-        :param components: component indices to export (default all)
-        """
-        if self.n == 0:
-            raise ValueError("the buffer holds no trajectories")
-        dataset = TrajectoryDataset.from_batch(self.episodes, self.component, [c.meta for c in self.components])
-        return dataset if components is None else dataset.select_components(components)
 
     def component_metadata(self) -> list[Mapping[str, Any]]:
         return [c.meta.to_json() | {"episodes": c.size} for c in self.components]

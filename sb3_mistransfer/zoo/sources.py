@@ -48,9 +48,10 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the mistransfer/* ids)
 from sb3_mistransfer import __version__
+from sb3_mistransfer.collection import collect_dataset
 from sb3_mistransfer.common.distributions import density_for_spaces
 from sb3_mistransfer.common.files import atomic_write
-from sb3_mistransfer.dataset import FORMAT_VERSION, TrajectoryDataset, collect_dataset
+from sb3_mistransfer.dataset import FORMAT_VERSION, TrajectoryDataset
 
 #: environment variable that overrides the default cache folder
 CACHE_ENV_VAR = "SB3_MISTRANSFER_CACHE"

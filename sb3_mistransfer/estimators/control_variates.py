@@ -216,16 +216,24 @@ class ControlVariateProjection:
         if n == 0:
             raise ValueError("cannot estimate a gradient from zero trajectories")
         if fit == "insample":
-            splits = [(np.ones(n, dtype=bool), np.ones(n, dtype=bool))]
+            folds, folds_used = np.zeros(n, dtype=np.int64), 1
         elif fit == "crossfit":
             folds_used = effective_folds(component, n_folds)
             folds = component_folds(component, folds_used)
-            splits = [(folds != fold, folds == fold) for fold in range(folds_used)]
         else:
             raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
         self.n, self.alpha = n, alpha
         self.component = np.asarray(component)
-        self.splits = [_SplitProjection(shared, fitting, held_out, self.component) for fitting, held_out in splits]
+        blocks = [_qr_block(shared, np.flatnonzero(folds == fold)) for fold in range(folds_used)]
+        if fit == "insample":
+            self.splits = [_SplitProjection(shared, blocks, [0], np.ones(n, dtype=bool), self.component, alpha)]
+        else:
+            self.splits = [
+                _SplitProjection(
+                    shared, blocks, [b for b in range(folds_used) if b != fold], folds == fold, self.component, alpha
+                )
+                for fold in range(folds_used)
+            ]
 
     def residuals(self, targets: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -239,40 +247,87 @@ class ControlVariateProjection:
         for split in self.splits:
             held = split.residuals(targets, own)
             residuals[:, :, split.held_out] = held
-            estimate += _held_out_means(held, split.component, self.alpha)
+            estimate += split.held_out_mean(held)
         return estimate / len(self.splits), residuals
 
     def residual_means(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
         """:return: the ``(B, E)`` estimates of :meth:`residuals`"""
         estimate = np.zeros(targets.shape[:2])
         for split in self.splits:
-            estimate += _held_out_means(split.residuals(targets, own), split.component, self.alpha)
+            estimate += split.held_out_mean(split.residuals(targets, own))
         return estimate / len(self.splits)
 
 
-class _SplitProjection:
-    """The pseudo-inverse of ``(B, n, K)`` shared columns on one split's fitting rows (see ControlVariateProjection)."""
+def _qr_block(shared: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    :return: the rows of a block, the thin QR factors ``Q (B, m, k)`` and ``R (B, k, K)`` of its shared columns, and
+        their squared norms ``(B, K)``
+    """
+    psi = shared[:, rows]
+    q, r = np.linalg.qr(psi)
+    return rows, q, r, np.einsum("bmk,bmk->bk", psi, psi)
 
-    def __init__(self, shared: np.ndarray, fitting: np.ndarray, held_out: np.ndarray, component: np.ndarray) -> None:
-        self.fitting, self.held_out, self.component = fitting, held_out, component[held_out]
-        psi = shared[:, fitting]  # (B, m, K)
-        norms = np.sqrt(np.einsum("bmk,bmk->bk", psi, psi))
+
+class _SplitProjection:
+    """
+    The pseudo-inverse of ``(B, n, K)`` shared columns on one split's fitting rows (see ControlVariateProjection),
+    from the QR factors of the row blocks the fitting rows are made of.
+
+    With ``psi_b = Q_b R_b`` per block, the fitting rows' (unit-norm scaled) columns are ``diag(Q_b) [R_b] D``: the
+    SVD of the small stacked ``[R_b] D = U S V^T`` gives the SVD of the fitting rows, with basis ``diag(Q_b) U``
+    (orthonormal as both factors are) and the same singular values, so one QR per block serves every fold.
+    """
+
+    def __init__(
+        self,
+        shared: np.ndarray,
+        blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+        fitting_blocks: list[int],
+        held_out: np.ndarray,
+        component: np.ndarray,
+        alpha: np.ndarray,
+    ) -> None:
+        n = shared.shape[1]
+        self.held_out = held_out
+        fitting = np.zeros(n, dtype=bool)
+        for b in fitting_blocks:
+            fitting[blocks[b][0]] = True
+        self.fitting = fitting
+        squared = np.sum([blocks[b][3] for b in fitting_blocks], axis=0)  # (B, K) column norms on the fitting rows
+        norms = np.sqrt(squared)
         self.scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
-        # The shared columns' SVD (unit-norm scaling) with np.linalg.pinv's cutoff: basis u of their span, and
-        # 1 / s on it (0 on the dropped directions)
-        u, singular, self.vt = np.linalg.svd(psi * self.scale[:, None, :], full_matrices=False)
+        stacked = np.concatenate([blocks[b][2] for b in fitting_blocks], axis=1) * self.scale[:, None, :]
+        u_small, singular, self.vt = np.linalg.svd(stacked, full_matrices=False)
         largest = singular.max(axis=1, initial=0.0)
         kept = singular > _RELATIVE_RANK_TOLERANCE * largest[:, None]
-        self.u = u * kept[:, None, :]
-        self.u_t = self.u.transpose(0, 2, 1)
+        u_small = u_small * kept[:, None, :]
+        # the basis on every row, zero on the held-out ones: (B, n, K)
+        basis = np.zeros((shared.shape[0], n, singular.shape[1]))
+        offset = 0
+        for b in fitting_blocks:
+            rows, q = blocks[b][0], blocks[b][1]
+            k = q.shape[2]
+            basis[:, rows] = q @ u_small[:, offset : offset + k]
+            offset += k
+        self.u = basis
+        self.u_t = basis.transpose(0, 2, 1)
         self.inverse = np.divide(1.0, singular, out=np.zeros_like(singular), where=kept)
         # an own column's direction outside the shared columns, in unit-norm scaling, against the solver's cutoff
         self.cutoff = _RELATIVE_RANK_TOLERANCE * np.maximum(largest, 1.0)
         self.held_shared_t = shared[:, held_out].transpose(0, 2, 1)  # (B, K, h)
+        # sum_j alpha_j mean_{i in j} r_i of the held-out rows as one dot product with these row weights
+        held_component = component[held_out]
+        counts = np.bincount(held_component, minlength=alpha.shape[0])
+        self.row_weights = alpha[held_component] / counts[held_component]
+        self.fit_mask = fitting.astype(np.float64)
+        self.in_sample = bool(held_out.all() and fitting.all())
 
     def residuals(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
         """:return: ``(B, E, h)`` held-out residuals of problems ``(B, E, n)`` fitted on the fitting rows"""
-        z, y = own[:, :, self.fitting], targets[:, :, self.fitting]
+        if self.in_sample:
+            return self._in_sample_residuals(targets, own)
+        z = own * self.fit_mask
+        y = targets * self.fit_mask
         z_u, y_u = z @ self.u, y @ self.u  # (B, E, K) coordinates in the shared span
         z_rest = z - z_u @ self.u_t
         y_rest = y - y_u @ self.u_t
@@ -284,6 +339,19 @@ class _SplitProjection:
         return (
             targets[:, :, self.held_out] - own_coef[:, :, None] * own[:, :, self.held_out] - shared_coef @ self.held_shared_t
         )
+
+    def _in_sample_residuals(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
+        # fitted and averaged on the same rows: y - a z - psi pinv(psi) (y - a z) = y_rest - a z_rest
+        z_rest = own - (own @ self.u) @ self.u_t
+        y_rest = targets - (targets @ self.u) @ self.u_t
+        zz = np.sum(z_rest * z_rest, axis=2)
+        independent = zz > self.cutoff[:, None] ** 2 * np.sum(own * own, axis=2)
+        own_coef = np.where(independent, np.sum(z_rest * y_rest, axis=2) / np.where(independent, zz, 1.0), 0.0)
+        return y_rest - own_coef[:, :, None] * z_rest
+
+    def held_out_mean(self, residuals: np.ndarray) -> np.ndarray:
+        """:return: ``(B, E)`` the held-out residuals' means per component recombined with ``alpha``"""
+        return residuals @ self.row_weights
 
 
 def fit_shared_design_residual_means(

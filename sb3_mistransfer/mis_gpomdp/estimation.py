@@ -109,26 +109,35 @@ class StoredData:
     def __init__(self, settings: EstimatorSettings, buffer: TrajectoryBuffer) -> None:
         self.settings, self.buffer = settings, buffer
         self.rows = estimation_rows(settings, buffer)
+        # After the longest stored episode every prefix quantity is frozen and every reward is zero, so the later
+        # steps add exactly nothing to any estimate: the estimators see the first ``steps`` columns only (a run
+        # with short episodes and a long time limit would otherwise pay for the padding).
+        lengths = buffer.lengths[self.rows]
+        self.steps = max(int(lengths.max()), 1) if lengths.size else buffer.horizon
         self._projections: dict[CVFit, ControlVariateProjection] = {}
 
     @cached_property
     def discounted(self) -> np.ndarray:
-        """``(n, T)`` discounted rewards (zero after the end)."""
+        """``(n, steps)`` discounted rewards (zero after the end)."""
+        return self._all_discounted[:, : self.steps]
+
+    @cached_property
+    def _all_discounted(self) -> np.ndarray:
         return self.buffer.discounted_rewards(self.rows)
 
     @cached_property
     def returns(self) -> np.ndarray:
-        return self.discounted.sum(axis=1)
+        return self._all_discounted.sum(axis=1)
 
     @cached_property
     def mask(self) -> np.ndarray:
-        return self.buffer.mask[self.rows]
+        return self.buffer.mask[self.rows, : self.steps]
 
     @cached_property
     def control_variates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Mixture control variates ``(n, T, K)``, group and component proportions, component of each row."""
+        """Mixture control variates ``(n, steps, K)``, group and component proportions, component of each row."""
         psi, alpha_groups = self.buffer.control_variates()
-        return psi, alpha_groups, self.buffer.component, self.buffer.component_sizes / len(self.buffer)
+        return psi[:, : self.steps], alpha_groups, self.buffer.component, self.buffer.component_sizes / len(self.buffer)
 
     def projection(self, fit: CVFit) -> ControlVariateProjection:
         """
@@ -208,10 +217,15 @@ class Estimation:
         """The estimator's estimate of the expected (discounted) return and its standard error."""
         return ESTIMATOR_TABLE[self.settings.name].expected_return(self)
 
+    @property
+    def step_weights(self) -> np.ndarray:
+        """``(n, steps)`` the weights of the steps that carry data (:attr:`StoredData.steps`)."""
+        return self.weights[:, : self.data.steps]
+
     @cached_property
     def scores(self) -> np.ndarray:
-        """``(n, T, d)`` cumulative scores, frozen after each episode's end."""
-        return self.buffer.cumulative_scores(self.family, self.theta, self.rows)
+        """``(n, steps, d)`` cumulative scores, frozen after each episode's end."""
+        return self.buffer.cumulative_scores(self.family, self.theta, self.rows)[:, : self.data.steps]
 
     @property
     def discounted(self) -> np.ndarray:
@@ -240,8 +254,8 @@ class Estimation:
 
     def surrogate(self, coefficients: np.ndarray) -> np.ndarray:
         """:return: ``sum_{i,t} c_{i,t} grad log pi(a_{i,t} | s_{i,t})`` of ``(n, T)`` coefficients (valid steps)"""
-        mask = self.mask
-        obs, actions = self.buffer.observations[self.rows][mask], self.buffer.actions[self.rows][mask]
+        mask, steps = self.mask, self.data.steps
+        obs, actions = self.buffer.observations[self.rows, :steps][mask], self.buffer.actions[self.rows, :steps][mask]
         return self.family.surrogate_gradient(self.theta, obs, actions, coefficients[mask])
 
     def cv_options(self) -> tuple[CVFit, int]:
@@ -250,7 +264,7 @@ class Estimation:
 
 def _cv_gradient(data: Estimation) -> np.ndarray:
     psi, alpha_groups, component, alpha = data.control_variates
-    w = data.weights[:, -1]
+    w = data.step_weights[:, -1]
     return cv_gradient(
         w, data.scores[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options(), data.projection
     )
@@ -259,20 +273,30 @@ def _cv_gradient(data: Estimation) -> np.ndarray:
 def _pdcv_gradient(data: Estimation) -> np.ndarray:
     psi, alpha_groups, component, alpha = data.control_variates
     return pdcv_gradient(
-        data.weights, data.scores, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options(), data.projection
+        data.step_weights,
+        data.scores,
+        data.discounted,
+        psi,
+        alpha_groups,
+        component,
+        alpha,
+        *data.cv_options(),
+        data.projection,
     )
 
 
 def _cv_return(data: Estimation) -> ReturnEstimate:
     psi, alpha_groups, component, alpha = data.control_variates
     return cv_return(
-        data.weights[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options(), data.projection
+        data.step_weights[:, -1], data.returns, psi[:, -1], alpha_groups, component, alpha, *data.cv_options(), data.projection
     )
 
 
 def _pdcv_return(data: Estimation) -> ReturnEstimate:
     psi, alpha_groups, component, alpha = data.control_variates
-    return pdcv_return(data.weights, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options(), data.projection)
+    return pdcv_return(
+        data.step_weights, data.discounted, psi, alpha_groups, component, alpha, *data.cv_options(), data.projection
+    )
 
 
 def _transfer_fit(data: Estimation) -> BaselineFit:
@@ -280,26 +304,26 @@ def _transfer_fit(data: Estimation) -> BaselineFit:
 
 
 def _trajectory_coefficients(data: Estimation) -> np.ndarray:
-    w = data.weights[:, -1]
+    w = data.step_weights[:, -1]
     return trajectory_coefficients(w, data.returns, data.mask, np.zeros_like(w), np.full(w.shape, 1.0 / w.shape[0]))
 
 
 def _per_decision_coefficients(data: Estimation) -> np.ndarray:
-    n = data.weights.shape[0]
+    n = data.step_weights.shape[0]
     return per_decision_coefficients(
-        data.weights, data.discounted, data.mask, np.zeros_like(data.weights), np.full(n, 1.0 / n)
+        data.step_weights, data.discounted, data.mask, np.zeros_like(data.step_weights), np.full(n, 1.0 / n)
     )
 
 
 def _reduced_trajectory(data: Estimation, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
-    w = data.weights[:, -1]
+    w = data.step_weights[:, -1]
     baselines, factors = scalar_baselines(data.returns[:, None], w[:, None], component, alpha, fit, data.settings.cv_folds)
     return trajectory_coefficients(w, data.returns, data.mask, baselines[:, 0], factors)
 
 
 def _reduced_per_decision(data: Estimation, component: np.ndarray, alpha: np.ndarray, fit: BaselineFit) -> np.ndarray:
-    baselines, factors = scalar_baselines(data.discounted, data.weights, component, alpha, fit, data.settings.cv_folds)
-    return per_decision_coefficients(data.weights, data.discounted, data.mask, baselines, factors)
+    baselines, factors = scalar_baselines(data.discounted, data.step_weights, component, alpha, fit, data.settings.cv_folds)
+    return per_decision_coefficients(data.step_weights, data.discounted, data.mask, baselines, factors)
 
 
 def _transfer_groups(data: Estimation) -> tuple[np.ndarray, np.ndarray]:
@@ -326,18 +350,18 @@ class Estimator:
 def _trajectory_row(name: str) -> Estimator:  # IS, MIS: they differ only in their weights (importance_weights)
     return Estimator(
         estimator_spec(name),
-        lambda d: trajectory_gradient(d.weights[:, -1], d.scores[:, -1], d.returns),
+        lambda d: trajectory_gradient(d.step_weights[:, -1], d.scores[:, -1], d.returns),
         _trajectory_coefficients,
-        lambda d: trajectory_return(d.weights[:, -1], d.returns),
+        lambda d: trajectory_return(d.step_weights[:, -1], d.returns),
     )
 
 
 def _per_decision_row(name: str) -> Estimator:  # PD-IS, PD-MIS
     return Estimator(
         estimator_spec(name),
-        lambda d: per_decision_gradient(d.weights, d.scores, d.discounted),
+        lambda d: per_decision_gradient(d.step_weights, d.scores, d.discounted),
         _per_decision_coefficients,
-        lambda d: per_decision_return(d.weights, d.discounted),
+        lambda d: per_decision_return(d.step_weights, d.discounted),
     )
 
 

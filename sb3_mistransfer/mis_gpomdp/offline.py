@@ -202,17 +202,15 @@ class TrustBound:
 
     def _estimates(self, weights: np.ndarray) -> np.ndarray:
         """``(m,)`` return estimates of ``(N, T, m)`` candidate weights (with control variates for CV and PDCV)"""
-        if self.settings.per_decision:
-            targets, weights_t = weights * self.discounted[:, :, None], weights
-        else:
-            targets = (weights[:, -1] * self.discounted.sum(axis=1)[:, None])[:, None, :]
-            weights_t = weights[:, -1:]
+        weights_t = weights if self.settings.per_decision else weights[:, -1:]
         if self.projection is None:
-            return targets.sum(axis=1).mean(axis=0)
+            if self.settings.per_decision:
+                return (weights * self.discounted[:, :, None]).sum(axis=1).mean(axis=0)
+            return (weights[:, -1] * self.discounted.sum(axis=1)[:, None]).mean(axis=0)
         # problems (t, candidate): y = w_t gamma^t r_t on [psi_t, w_t - 1]; (T', m, N)
-        by_time = np.ascontiguousarray(targets.transpose(1, 2, 0))
-        excess = np.ascontiguousarray(weights_t.transpose(1, 2, 0)) - 1.0
-        return self.projection.residual_means(by_time, excess).sum(axis=0)
+        by_time = np.ascontiguousarray(weights_t.transpose(1, 2, 0))
+        rewards = self.discounted.T if self.settings.per_decision else self.discounted.sum(axis=1)[None]
+        return self.projection.residual_means(by_time * rewards[:, None, :], by_time - 1.0).sum(axis=0)
 
     def log_divergences(self, distributions: np.ndarray) -> np.ndarray:
         """

@@ -4,7 +4,9 @@ Issue 24's ratios, measured in one process (same machine, same data): on the pap
 episodes of T = 20):
 
 - a bare gymnasium loop over 500 episodes with the same linear-Gaussian policy (numpy, no SB3);
-- GPOMDP ``learn()`` (batch 10) over the same 500 episodes;
+- GPOMDP ``learn()`` (batch 10) over the same 500 episodes, from the env id (one ``env.step`` per step, as the
+  user's id is stepped today) and from the batched ``envs.vec_env.make_vec_env(id, n_envs=10)`` (the batch's 10
+  episodes in one vectorised call per time step: other random streams, hence other episodes, same distribution);
 - PDCV ``learn()`` with the sources, one step per batch, and with ``offline_steps="auto"``;
 - the fixed cost of one iteration on a tiny buffer (one-step episodes, no env delay), for every estimator.
 
@@ -28,13 +30,15 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
+from typing import Any  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
 import envs  # noqa: E402, F401  (registers the mistransfer/* ids)
-from sb3_mistransfer import MISGPOMDP  # noqa: E402
+from envs.vec_env import make_vec_env  # noqa: E402
+from sb3_mistransfer import MISGPOMDP, TrajectoryDataset  # noqa: E402
 from sb3_mistransfer.experiments.lqg import ENV_ID, PAPER_HYPERPARAMETERS, THETA_0, paper_sources  # noqa: E402
 
 EPISODES = 500
@@ -67,11 +71,12 @@ def bare_loop() -> None:
             done = terminated or truncated
 
 
-def learner(estimator: str, sources: object, **kwargs: object) -> Callable[[], object]:
+def learner(estimator: str, sources: TrajectoryDataset | None, vectorised: bool = False, **kwargs: Any) -> Callable[[], Any]:
     def run() -> MISGPOMDP:
         transfer = estimator not in ("GPOMDP", "REINFORCE")
+        env = make_vec_env(ENV_ID, n_envs=PAPER_HYPERPARAMETERS["batch_episodes"]) if vectorised else ENV_ID
         model = MISGPOMDP(
-            "LinearPolicy", ENV_ID, sources=sources if transfer else None, estimator=estimator,
+            "LinearPolicy", env, sources=sources if transfer else None, estimator=estimator,
             policy_kwargs={"theta_init": [THETA_0]}, seed=0, **{**PAPER_HYPERPARAMETERS, **kwargs},
         )  # fmt: skip
         return model.learn(EPISODES * HORIZON)
@@ -113,11 +118,13 @@ def main() -> None:
     learner("GPOMDP", None)()  # warm-up: torch's optimizer import, numpy's first calls
     bare = best_of(args.repeats, bare_loop)
     gpomdp = best_of(args.repeats, learner("GPOMDP", None))
+    batched = best_of(args.repeats, learner("GPOMDP", None, vectorised=True))
     pdcv = best_of(args.repeats, learner("PDCV", sources))
     auto = best_of(args.repeats, learner("PDCV", sources, offline_steps="auto"))
     print(f"LQG transfer, {EPISODES} target episodes, 1 BLAS thread, best of {args.repeats}")
     print(f"  bare gymnasium loop   {bare:7.3f} s")
     print(f"  GPOMDP learn()        {gpomdp:7.3f} s   GPOMDP / bare loop  = {gpomdp / bare:5.2f}  (target <= 1.0)")
+    print(f"  GPOMDP, batched env   {batched:7.3f} s   batched / bare loop = {batched / bare:5.2f}  (make_vec_env(id, 10))")
     print(f"  PDCV learn()          {pdcv:7.3f} s   PDCV / GPOMDP       = {pdcv / gpomdp:5.2f}  (target <= 2.5)")
     print(f"  PDCV 'auto' learn()   {auto:7.3f} s   auto / one step     = {auto / pdcv:5.2f}  (target <= 2)")
     print("fixed cost per iteration, one-step episodes, 5 per batch (target <= 10 ms):")

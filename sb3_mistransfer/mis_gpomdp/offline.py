@@ -202,6 +202,7 @@ class TrustBound:
 
     def _estimates(self, weights: np.ndarray) -> np.ndarray:
         """``(m,)`` return estimates of ``(N, T, m)`` candidate weights (with control variates for CV and PDCV)"""
+        weights = weights[:, : self.data.steps]  # the steps that carry data (StoredData.steps)
         weights_t = weights if self.settings.per_decision else weights[:, -1:]
         if self.projection is None:
             if self.settings.per_decision:

@@ -32,10 +32,12 @@ def component_folds(component: np.ndarray, n_folds: int) -> np.ndarray:
     :return: fold index ``(n,)``
     """
     component = np.asarray(component)
+    order = np.argsort(component, kind="stable")  # rows of each component together, in data order
+    ordered = component[order]
+    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])  # first position of each component
+    position = np.arange(component.shape[0]) - np.repeat(starts, np.diff(np.r_[starts, component.shape[0]]))
     folds = np.empty(component.shape[0], dtype=np.int64)
-    for j in np.unique(component):
-        rows = np.flatnonzero(component == j)
-        folds[rows] = np.arange(rows.shape[0]) % n_folds
+    folds[order] = position % n_folds
     return folds
 
 
@@ -202,6 +204,11 @@ class ControlVariateProjection:
     minimum-norm least-squares solutions (columns scaled to unit norm on the fitting rows, singular values below
     ``1e-10`` of the largest dropped, as ``np.linalg.pinv``).
 
+    The rows are cut into their folds, each factored once (``psi_f = Q_f R_f``): the fitting rows of a split are
+    ``diag(Q_f) [R_f]``, so the SVD of the small stacked ``[R_f] D = U S V^T`` (``D`` the unit-norm scaling) gives
+    theirs, with the orthonormal basis ``diag(Q_f) U``. A problem's column ``z`` then enters only through
+    ``z_f Q_f`` and the norm of its part outside ``span(Q_f)``, computed once per fold for every split.
+
     :param shared: ``(B, n, K)`` the shared columns of each block
     :param component: component index per trajectory ``(n,)``
     :param alpha: component proportions ``(M,)``
@@ -223,17 +230,12 @@ class ControlVariateProjection:
         else:
             raise ValueError(f"unknown cv_fit {fit!r}; expected 'crossfit' or 'insample'")
         self.n, self.alpha = n, alpha
-        self.component = np.asarray(component)
-        blocks = [_qr_block(shared, np.flatnonzero(folds == fold)) for fold in range(folds_used)]
+        component = np.asarray(component)
+        self.folds = [_Fold(shared, np.flatnonzero(folds == fold), component, alpha) for fold in range(folds_used)]
         if fit == "insample":
-            self.splits = [_SplitProjection(shared, blocks, [0], np.ones(n, dtype=bool), self.component, alpha)]
+            self.splits = [_Split(self.folds, [0], 0)]
         else:
-            self.splits = [
-                _SplitProjection(
-                    shared, blocks, [b for b in range(folds_used) if b != fold], folds == fold, self.component, alpha
-                )
-                for fold in range(folds_used)
-            ]
+            self.splits = [_Split(self.folds, [f for f in range(folds_used) if f != held], held) for held in range(folds_used)]
 
     def residuals(self, targets: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -244,114 +246,98 @@ class ControlVariateProjection:
         """
         estimate = np.zeros(targets.shape[:2])
         residuals = np.empty_like(targets)
+        parts = [fold.parts(targets, own) for fold in self.folds]
         for split in self.splits:
-            held = split.residuals(targets, own)
-            residuals[:, :, split.held_out] = held
-            estimate += split.held_out_mean(held)
+            held = split.residuals(parts)
+            residuals[:, :, self.folds[split.held].rows] = held
+            estimate += held @ self.folds[split.held].row_weights
         return estimate / len(self.splits), residuals
 
     def residual_means(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
         """:return: the ``(B, E)`` estimates of :meth:`residuals`"""
         estimate = np.zeros(targets.shape[:2])
+        parts = [fold.parts(targets, own) for fold in self.folds]
         for split in self.splits:
-            estimate += split.held_out_mean(split.residuals(targets, own))
+            estimate += split.residuals(parts) @ self.folds[split.held].row_weights
         return estimate / len(self.splits)
 
 
-def _qr_block(shared: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+class _FoldParts:
     """
-    :return: the rows of a block, the thin QR factors ``Q (B, m, k)`` and ``R (B, k, K)`` of its shared columns, and
-        their squared norms ``(B, K)``
-    """
-    psi = shared[:, rows]
-    q, r = np.linalg.qr(psi)
-    return rows, q, r, np.einsum("bmk,bmk->bk", psi, psi)
-
-
-class _SplitProjection:
-    """
-    The pseudo-inverse of ``(B, n, K)`` shared columns on one split's fitting rows (see ControlVariateProjection),
-    from the QR factors of the row blocks the fitting rows are made of.
-
-    With ``psi_b = Q_b R_b`` per block, the fitting rows' (unit-norm scaled) columns are ``diag(Q_b) [R_b] D``: the
-    SVD of the small stacked ``[R_b] D = U S V^T`` gives the SVD of the fitting rows, with basis ``diag(Q_b) U``
-    (orthonormal as both factors are) and the same singular values, so one QR per block serves every fold.
+    A problem's targets ``y`` and own columns ``z`` on one fold: their coordinates in the fold's ``Q`` and the
+    products of their parts outside ``span(Q)`` (each computed as an explicit vector: no cancellation).
     """
 
-    def __init__(
-        self,
-        shared: np.ndarray,
-        blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-        fitting_blocks: list[int],
-        held_out: np.ndarray,
-        component: np.ndarray,
-        alpha: np.ndarray,
-    ) -> None:
-        n = shared.shape[1]
-        self.held_out = held_out
-        fitting = np.zeros(n, dtype=bool)
-        for b in fitting_blocks:
-            fitting[blocks[b][0]] = True
-        self.fitting = fitting
-        squared = np.sum([blocks[b][3] for b in fitting_blocks], axis=0)  # (B, K) column norms on the fitting rows
-        norms = np.sqrt(squared)
+    def __init__(self, fold: "_Fold", targets: np.ndarray, own: np.ndarray) -> None:
+        self.y, self.z = targets[:, :, fold.rows], own[:, :, fold.rows]  # (B, E, m)
+        self.yq, self.zq = self.y @ fold.q, self.z @ fold.q  # (B, E, k)
+        z_out = self.z - self.zq @ fold.q_t
+        y_out = self.y - self.yq @ fold.q_t
+        self.zz_out = np.sum(z_out * z_out, axis=2)
+        self.zy_out = np.sum(z_out * y_out, axis=2)
+        self.zz = np.sum(self.z * self.z, axis=2)
+
+
+class _Fold:
+    """One fold's rows, the thin QR factors of its shared columns and the weights of its held-out mean."""
+
+    def __init__(self, shared: np.ndarray, rows: np.ndarray, component: np.ndarray, alpha: np.ndarray) -> None:
+        self.rows = rows
+        psi = shared[:, rows]  # (B, m, K)
+        self.q, self.r = np.linalg.qr(psi)  # (B, m, k), (B, k, K)
+        self.q_t = self.q.transpose(0, 2, 1)
+        self.squared_norms = np.einsum("bmk,bmk->bk", psi, psi)
+        self.shared_t = psi.transpose(0, 2, 1)  # (B, K, m)
+        # sum_j alpha_j mean_{i in j} r_i over the fold's rows as one dot product
+        held_component = component[rows]
+        counts = np.bincount(held_component, minlength=alpha.shape[0])
+        self.row_weights = alpha[held_component] / counts[held_component]
+
+    def parts(self, targets: np.ndarray, own: np.ndarray) -> _FoldParts:
+        return _FoldParts(self, targets, own)
+
+
+class _Split:
+    """The pseudo-inverse of the shared columns on the fitting folds of one split, and its held-out fold."""
+
+    def __init__(self, folds: list[_Fold], fitting: list[int], held: int) -> None:
+        self.fitting, self.held = fitting, held
+        norms = np.sqrt(np.sum([folds[f].squared_norms for f in fitting], axis=0))  # (B, K) on the fitting rows
         self.scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
-        stacked = np.concatenate([blocks[b][2] for b in fitting_blocks], axis=1) * self.scale[:, None, :]
-        u_small, singular, self.vt = np.linalg.svd(stacked, full_matrices=False)
+        stacked = np.concatenate([folds[f].r for f in fitting], axis=1) * self.scale[:, None, :]
+        u, singular, self.vt = np.linalg.svd(stacked, full_matrices=False)
         largest = singular.max(axis=1, initial=0.0)
         kept = singular > _RELATIVE_RANK_TOLERANCE * largest[:, None]
-        u_small = u_small * kept[:, None, :]
-        # the basis on every row, zero on the held-out ones: (B, n, K)
-        basis = np.zeros((shared.shape[0], n, singular.shape[1]))
-        offset = 0
-        for b in fitting_blocks:
-            rows, q = blocks[b][0], blocks[b][1]
-            k = q.shape[2]
-            basis[:, rows] = q @ u_small[:, offset : offset + k]
-            offset += k
-        self.u = basis
-        self.u_t = basis.transpose(0, 2, 1)
+        u = u * kept[:, None, :]
+        # each fitting fold's rows of U: the basis on its rows is Q_f U_f
+        bounds = np.cumsum([0] + [folds[f].r.shape[1] for f in fitting])
+        self.u = [u[:, bounds[k] : bounds[k + 1]] for k in range(len(fitting))]  # (B, k_f, K)
         self.inverse = np.divide(1.0, singular, out=np.zeros_like(singular), where=kept)
         # an own column's direction outside the shared columns, in unit-norm scaling, against the solver's cutoff
         self.cutoff = _RELATIVE_RANK_TOLERANCE * np.maximum(largest, 1.0)
-        self.held_shared_t = shared[:, held_out].transpose(0, 2, 1)  # (B, K, h)
-        # sum_j alpha_j mean_{i in j} r_i of the held-out rows as one dot product with these row weights
-        held_component = component[held_out]
-        counts = np.bincount(held_component, minlength=alpha.shape[0])
-        self.row_weights = alpha[held_component] / counts[held_component]
-        self.fit_mask = fitting.astype(np.float64)
-        self.in_sample = bool(held_out.all() and fitting.all())
+        self.held_shared_t = folds[held].shared_t
 
-    def residuals(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
-        """:return: ``(B, E, h)`` held-out residuals of problems ``(B, E, n)`` fitted on the fitting rows"""
-        if self.in_sample:
-            return self._in_sample_residuals(targets, own)
-        z = own * self.fit_mask
-        y = targets * self.fit_mask
-        z_u, y_u = z @ self.u, y @ self.u  # (B, E, K) coordinates in the shared span
-        z_rest = z - z_u @ self.u_t
-        y_rest = y - y_u @ self.u_t
-        zz = np.sum(z_rest * z_rest, axis=2)
-        independent = zz > self.cutoff[:, None] ** 2 * np.sum(z * z, axis=2)
-        own_coef = np.where(independent, np.sum(z_rest * y_rest, axis=2) / np.where(independent, zz, 1.0), 0.0)
+    def residuals(self, parts: list[_FoldParts]) -> np.ndarray:
+        """:return: ``(B, E, h)`` held-out residuals of the problems of ``parts``, fitted on the fitting folds"""
+        fitting = [parts[f] for f in self.fitting]
+        z_u = np.sum([p.zq @ u for p, u in zip(fitting, self.u, strict=True)], axis=0)  # (B, E, K) basis coordinates
+        y_u = np.sum([p.yq @ u for p, u in zip(fitting, self.u, strict=True)], axis=0)
+        zz = np.zeros(z_u.shape[:2])
+        zy = np.zeros(z_u.shape[:2])
+        sum_zz = np.zeros(z_u.shape[:2])
+        for p, u in zip(fitting, self.u, strict=True):
+            u_t = u.transpose(0, 2, 1)
+            z_in = p.zq - z_u @ u_t  # the part inside span(Q_f) but outside the basis
+            y_in = p.yq - y_u @ u_t
+            zz += p.zz_out + np.sum(z_in * z_in, axis=2)
+            zy += p.zy_out + np.sum(z_in * y_in, axis=2)
+            sum_zz += p.zz
+        independent = zz > self.cutoff[:, None] ** 2 * sum_zz
+        own_coef = np.where(independent, zy / np.where(independent, zz, 1.0), 0.0)
         # the shared columns' coefficients pinv(psi) (y - own_coef z), back in the unscaled columns: (B, E, K)
         shared_coef = (((y_u - own_coef[:, :, None] * z_u) * self.inverse[:, None, :]) @ self.vt) * self.scale[:, None, :]
-        return (
-            targets[:, :, self.held_out] - own_coef[:, :, None] * own[:, :, self.held_out] - shared_coef @ self.held_shared_t
-        )
-
-    def _in_sample_residuals(self, targets: np.ndarray, own: np.ndarray) -> np.ndarray:
-        # fitted and averaged on the same rows: y - a z - psi pinv(psi) (y - a z) = y_rest - a z_rest
-        z_rest = own - (own @ self.u) @ self.u_t
-        y_rest = targets - (targets @ self.u) @ self.u_t
-        zz = np.sum(z_rest * z_rest, axis=2)
-        independent = zz > self.cutoff[:, None] ** 2 * np.sum(own * own, axis=2)
-        own_coef = np.where(independent, np.sum(z_rest * y_rest, axis=2) / np.where(independent, zz, 1.0), 0.0)
-        return y_rest - own_coef[:, :, None] * z_rest
-
-    def held_out_mean(self, residuals: np.ndarray) -> np.ndarray:
-        """:return: ``(B, E)`` the held-out residuals' means per component recombined with ``alpha``"""
-        return residuals @ self.row_weights
+        held = parts[self.held]
+        return held.y - own_coef[:, :, None] * held.z - shared_coef @ self.held_shared_t
 
 
 def fit_shared_design_residual_means(

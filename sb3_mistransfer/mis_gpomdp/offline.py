@@ -57,6 +57,9 @@ AUTO_MAX_STEPS = 10
 DEFAULT_PENALTY = 0.1
 #: candidates per line search at most (``offline_kwargs["max_evaluations"]``)
 DEFAULT_MAX_EVALUATIONS = 7
+#: the trust bound's return scale is at least this fraction of the spread of every stored return (the spread of
+#: the last batch's returns otherwise; see :class:`TrustBound`)
+SPREAD_FLOOR = 0.1
 _OFFLINE_KEYS = ("max_steps", "penalty", "max_evaluations")
 
 
@@ -167,7 +170,11 @@ class TrustBound:
     mixture), fitted in sample: the mixture columns are fixed during a batch, so every candidate's regression uses
     the in-sample projection on their span of :meth:`StoredData.projection` (the one the in-sample gradient and
     return estimate use), and the in-sample fit's small bias does not matter for comparing candidates on the same
-    data. ``sd(R)`` is the standard deviation of the discounted returns of the last batch.
+    data. ``sd(R)`` is the standard deviation of the discounted returns of the last batch, but at least
+    :data:`SPREAD_FLOOR` times that of every stored trajectory: the last batch's returns may all be equal (minigolf
+    from ``theta = 0``), and without a floor the penalty would vanish with them, so that a candidate whose weights
+    vanish on every stored trajectory -- estimate ~0, the best return of an env with negative rewards -- would win
+    the line search however far it lies from the data.
     ``sd(R) * sqrt(d_2 / N)`` is the standard error an importance-sampling estimate from ``N`` trajectories with
     second moment ``d_2`` of its weights would have, so ``penalty = 1`` subtracts one predicted standard error.
 
@@ -185,9 +192,16 @@ class TrustBound:
         self.n = len(buffer)
         self.discounted = data.discounted
         # the spread of the returns of the policy the data were just collected with: the scale of what the estimate
-        # weights near it (the spread of every stored return counts the worst source policies)
+        # weights near it (the spread of every stored return counts the worst source policies) -- floored at a
+        # fraction of the spread of every stored return: a batch whose returns are all equal (minigolf from theta =
+        # 0: twenty short putts, -20, every episode) says nothing about the returns a candidate may have, and a zero
+        # scale would remove the penalty, leaving the bare estimate, which is ~0 -- the best return of an env with
+        # negative rewards -- wherever the candidate's weights vanish on all the stored data
+        totals = self.discounted.sum(axis=1)
         latest = buffer.rows_of(buffer.last_target_component())
-        self.return_spread = float(np.std(self.discounted[latest].sum(axis=1)))
+        self.latest_spread = float(np.std(totals[latest]))
+        self.stored_spread = float(np.std(totals))
+        self.return_spread = max(self.latest_spread, SPREAD_FLOOR * self.stored_spread)
         # Each stored step under its own behaviour policy (a Gaussian's mean and log-std, a categorical's
         # log-probabilities), computed once per batch.
         width = family.distributions(theta, buffer.observations[:1, :1]).shape[-1]
@@ -382,6 +396,7 @@ __all__ = [
     "AUTO_MAX_STEPS",
     "DEFAULT_MAX_EVALUATIONS",
     "DEFAULT_PENALTY",
+    "SPREAD_FLOOR",
     "InnerLoop",
     "OfflineSettings",
     "OfflineStep",

@@ -127,7 +127,7 @@ def _bound_by_hand(model: MISGPOMDP, theta: np.ndarray, penalty: float) -> float
     The trust bound of docs/mis_gpomdp.md written out for a 1-D linear-Gaussian policy of fixed std: PDCV's return
     estimate with in-sample control variates (least squares per time step on the mixture columns and w - 1), minus
     the penalty from the per-trajectory divergence products bounded over the components, scaled by the standard
-    deviation of the last batch's returns.
+    deviation of the last batch's returns (at least a tenth of that of every stored return).
     """
     buffer = model.trajectory_buffer
     model.set_policy_params(theta)
@@ -150,8 +150,8 @@ def _bound_by_hand(model: MISGPOMDP, theta: np.ndarray, penalty: float) -> float
             states = buffer.observations[i, buffer.mask[i], 0]
             per_trajectory.append(np.exp(np.sum((theta[0] - comp.params[0]) ** 2 * states**2 / sigma2)))
         inverse += (comp.size / n) / np.mean(per_trajectory)
-    latest = buffer.rows_of(buffer.last_target_component())  # the spread of the batch just collected
-    spread = np.std(discounted[latest].sum(axis=1))
+    latest = buffer.rows_of(buffer.last_target_component())  # the spread of the batch just collected,
+    spread = max(np.std(discounted[latest].sum(axis=1)), 0.1 * np.std(discounted.sum(axis=1)))  # floored by all
     return float(estimate - penalty * spread * math.sqrt((1.0 / inverse) / n))
 
 

@@ -47,7 +47,14 @@ def _check_run(out: Path, key: str, seed: int, config: dict, stdout: str) -> Non
         assert np.isnan(batches[-1]) and np.all(np.isfinite(record.column("ess")[:-1]))
 
 
-@pytest.mark.parametrize("name", sorted(SCENARIOS))
+#: the slowest smoke runs (about 40 s each), whose policy classes the default suite checks elsewhere
+#: (tests/mis_gpomdp/test_mlp_policy.py, test_unbiased_policies.py): in the slow suite only, to keep the default run short
+SLOW_SCENARIOS = {"cartpole-mlp-step-sizes", "discrete-cartpole-step-sizes"}
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(name, marks=pytest.mark.slow) if name in SLOW_SCENARIOS else name for name in sorted(SCENARIOS)]
+)
 def test_scenario_runs_plots_and_reports(
     name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], source_cache: Path
 ) -> None:

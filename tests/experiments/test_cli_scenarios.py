@@ -47,9 +47,10 @@ def _check_run(out: Path, key: str, seed: int, config: dict, stdout: str) -> Non
         assert np.isnan(batches[-1]) and np.all(np.isfinite(record.column("ess")[:-1]))
 
 
-#: the slowest smoke runs (about 40 s each), whose policy classes the default suite checks elsewhere
-#: (tests/mis_gpomdp/test_mlp_policy.py, test_unbiased_policies.py): in the slow suite only, to keep the default run short
-SLOW_SCENARIOS = {"cartpole-mlp-step-sizes", "discrete-cartpole-step-sizes"}
+#: the slowest smoke runs (35-40 s each): in the slow suite only, to keep the default run short. Their policy classes
+#: are checked elsewhere (tests/mis_gpomdp/test_mlp_policy.py, test_unbiased_policies.py) and minigolf-step-sizes
+#: runs the same fresh-episode curve path in the default suite
+SLOW_SCENARIOS = {"cartpole-mlp-step-sizes", "discrete-cartpole-step-sizes", "cartpole-step-sizes"}
 
 
 @pytest.mark.parametrize(

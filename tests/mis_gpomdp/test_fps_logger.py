@@ -52,12 +52,14 @@ class InMemoryLogger(Logger):
         pass
 
 
-#: the padded caches of the transfer estimators (see the module docstring)
+#: the padded caches of the transfer estimators (see the module docstring); these known failures run in the slow suite
 PADDED = pytest.mark.xfail(strict=False, reason="caches padded to the default 1000-step time limit (issue 24, open)")
 CASES = [
     *[pytest.param(name, 1, id=f"{name}-horizon-1") for name in ESTIMATORS],
     *[
-        pytest.param(name, None, id=f"{name}-no-horizon", marks=() if name in NO_TRANSFER_ESTIMATORS else PADDED)
+        pytest.param(
+            name, None, id=f"{name}-no-horizon", marks=() if name in NO_TRANSFER_ESTIMATORS else (PADDED, pytest.mark.slow)
+        )
         for name in ESTIMATORS
     ],
 ]

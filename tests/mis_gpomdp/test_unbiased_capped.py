@@ -217,6 +217,7 @@ def kept_three(rule: str, n_reps: int, seed: int) -> dict[str, np.ndarray]:
     return {name: np.array(values) for name, values in out.items()}
 
 
+@pytest.mark.slow  # a 20 s power check of a rule nothing uses; the default suite checks the cap's unbiasedness above
 def test_evicting_by_age_is_unbiased_and_by_weight_mass_is_not() -> None:
     """
     Keeping three of six indistinguishable sources by age is unbiased; by weight mass (a rule that reads their
